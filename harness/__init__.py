@@ -1,0 +1,1 @@
+"""The benchmark harness: CLI, cameras, demos, evaluation, reports."""

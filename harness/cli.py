@@ -1,0 +1,48 @@
+"""The `harness` command line (ARCHITECTURE.md, "The command line")."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+
+def _add_json(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--json", action="store_true", help="print one JSON object instead of text")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="harness", description="ChainedDiffuser benchmark harness")
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    p = sub.add_parser("doctor", help="check renderer, physics, planner, policy module, text encoder")
+    p.add_argument("--only", nargs="+", metavar="COMPONENT", help="check only these components")
+    _add_json(p)
+
+    t = sub.add_parser("tasks", help="the task suite").add_subparsers(dest="tasks_command", required=True)
+    p = t.add_parser("list", help="every task with its variations and group")
+    _add_json(p)
+    p = t.add_parser("check", help="run the scripted expert on N seeds and report its success")
+    p.add_argument("--task", required=True)
+    p.add_argument("--episodes", type=int, default=10)
+    p.add_argument("--seed-start", type=int, default=None, help="first seed (default: the test range)")
+    p.add_argument("--variation", type=int, default=None, help="only this variation (default: cycle through all)")
+    p.add_argument("--render-out", default=None, help="write first/last frame PNGs of the first episode here")
+    _add_json(p)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    if args.command == "doctor":
+        from harness import doctor
+
+        return doctor.main(args)
+    if args.command == "tasks":
+        from harness import task_cli
+
+        return task_cli.main(args)
+    raise AssertionError(args.command)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,62 @@
+//! A tiny real forward pass through tch, for `harness doctor`: proves libtorch is linked,
+//! the attention kernel runs, and results are reproducible from a seed.
+
+use tch::{nn, nn::Module, Device, Kind, Tensor};
+
+/// What the forward pass produced.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ProbeReport {
+    /// Output shape, (batch, queries, features).
+    pub shape: Vec<i64>,
+    /// Sum of the output: the same seed gives the same value.
+    pub checksum: f64,
+    pub torch_threads: i32,
+    pub cuda_available: bool,
+}
+
+/// One cross-attention layer (projections + fused scaled-dot-product attention) on seeded
+/// random tokens; errors if the output is not finite.
+pub fn forward_check(seed: i64) -> Result<ProbeReport, String> {
+    tch::manual_seed(seed);
+    let vs = nn::VarStore::new(Device::Cpu);
+    let root = vs.root();
+    let (batch, queries, keys, features, heads) = (2i64, 16i64, 64i64, 24i64, 4i64);
+    let q_proj = nn::linear(&root / "q", features, features, Default::default());
+    let k_proj = nn::linear(&root / "k", features, features, Default::default());
+    let v_proj = nn::linear(&root / "v", features, features, Default::default());
+    let x = Tensor::randn([batch, queries, features], (Kind::Float, Device::Cpu));
+    let ctx = Tensor::randn([batch, keys, features], (Kind::Float, Device::Cpu));
+    // (B, N, F) -> (B, heads, N, F / heads)
+    let split = |t: Tensor, n: i64| t.view([batch, n, heads, features / heads]).transpose(1, 2);
+    let q = split(q_proj.forward(&x), queries);
+    let k = split(k_proj.forward(&ctx), keys);
+    let v = split(v_proj.forward(&ctx), keys);
+    let out = Tensor::scaled_dot_product_attention(&q, &k, &v, None::<&Tensor>, 0.0, false, None, false)
+        .transpose(1, 2)
+        .reshape([batch, queries, features]);
+    let checksum = out.sum(Kind::Double).double_value(&[]);
+    if !checksum.is_finite() {
+        return Err(format!("attention output is not finite (sum = {checksum})"));
+    }
+    Ok(ProbeReport {
+        shape: out.size(),
+        checksum,
+        torch_threads: tch::get_num_threads(),
+        cuda_available: tch::Cuda::is_available(),
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn forward_is_finite_and_seeded() {
+        let a = forward_check(7).unwrap();
+        let b = forward_check(7).unwrap();
+        let c = forward_check(8).unwrap();
+        assert_eq!(a.shape, vec![2, 16, 24]);
+        assert_eq!(a.checksum, b.checksum);
+        assert_ne!(a.checksum, c.checksum);
+    }
+}

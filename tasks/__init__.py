@@ -1,0 +1,1 @@
+"""The task suite: RLBench-style tasks rebuilt procedurally in ManiSkill3."""

@@ -1,0 +1,91 @@
+"""The scene every task shares: a table whose top is the world's z = 0 plane, a Franka
+Panda behind it, and the RLBench camera rig (tasks/rig.py).
+
+A task subclasses `RigTask`, adds its objects in `_load_scene` (after calling
+`super()._load_scene`) and places them in `_initialize_episode`.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import sapien
+import torch
+from mani_skill.envs.sapien_env import BaseEnv
+from mani_skill.sensors.camera import CameraConfig
+from mani_skill.utils import sapien_utils
+from mani_skill.utils.building.ground import build_ground
+
+from tasks import rig
+
+TABLE_SIZE = (1.6, 1.4, 0.05)  # m (x, y, thickness); its top is z = 0
+TABLE_CENTER_X = 0.1  # m
+FLOOR_Z = -0.75  # m, the floor under the table
+# Panda resting configuration (7 arm joints + 2 finger joints), arm above the table.
+PANDA_REST_QPOS = np.array([0.0, np.pi / 8, 0.0, -5 * np.pi / 8, 0.0, 3 * np.pi / 4, np.pi / 4, 0.04, 0.04])
+
+
+class RigTask(BaseEnv):
+    """Base of all tasks. Keyword arguments beyond ManiSkill's:
+
+    resolution: square image size of every rig camera (rig.RESOLUTIONS per preset).
+    camera_perturb_seed: if set, the shoulder cameras are turned as in paper Table 4,
+        by angles drawn from this seed (the harness passes the episode seed).
+    cameras: which rig cameras to render (default: all four).
+    """
+
+    SUPPORTED_ROBOTS = ["panda"]
+    SUPPORTED_REWARD_MODES = ["none", "sparse"]
+
+    def __init__(
+        self,
+        *args,
+        robot_uids="panda",
+        resolution: int = rig.RESOLUTIONS["cpu"],
+        camera_perturb_seed: int | None = None,
+        cameras=rig.CAMERA_NAMES,
+        **kwargs,
+    ):
+        if int(resolution) < 16:
+            raise ValueError(f"resolution must be at least 16 pixels, got {resolution}")
+        self.resolution = int(resolution)
+        self.camera_perturb_seed = camera_perturb_seed
+        self.camera_names = tuple(cameras)
+        kwargs.setdefault("reward_mode", "none")
+        super().__init__(*args, robot_uids=robot_uids, **kwargs)
+
+    # -- sensors -----------------------------------------------------------------------
+    @property
+    def _default_sensor_configs(self):
+        # The wrist camera needs the robot's hand link, which exists only after the agent
+        # is loaded; ManiSkill builds sensors after _load_agent, so this is safe.
+        hand = self.agent.robot.links_map[rig.WRIST_MOUNT_LINK]
+        return rig.camera_configs(self.resolution, hand, self.camera_perturb_seed, self.camera_names)
+
+    @property
+    def _default_human_render_camera_configs(self):
+        pose = sapien_utils.look_at([1.0, -0.9, 0.9], [0.0, 0.0, 0.1])
+        return CameraConfig("render_camera", pose, 512, 512, 1.0, 0.01, 10)
+
+    # -- scene -------------------------------------------------------------------------
+    def _load_agent(self, options: dict):
+        super()._load_agent(options, sapien.Pose(p=[rig.ROBOT_BASE_X, 0.0, 0.0]))
+
+    def _load_scene(self, options: dict):
+        builder = self.scene.create_actor_builder()
+        half = [TABLE_SIZE[0] / 2, TABLE_SIZE[1] / 2, TABLE_SIZE[2] / 2]
+        pose = sapien.Pose(p=[TABLE_CENTER_X, 0.0, -half[2]])
+        builder.add_box_collision(pose=pose, half_size=half)
+        builder.add_box_visual(pose=pose, half_size=half, material=sapien.render.RenderMaterial(base_color=[0.72, 0.6, 0.45, 1]))
+        builder.initial_pose = sapien.Pose()
+        self.table = builder.build_kinematic(name="table")
+        self.ground = build_ground(self.scene, altitude=FLOOR_Z)
+
+    def _initialize_episode(self, env_idx: torch.Tensor, options: dict):
+        self.agent.reset(torch.as_tensor(PANDA_REST_QPOS, dtype=torch.float32))
+        self.agent.robot.set_pose(sapien.Pose(p=[rig.ROBOT_BASE_X, 0.0, 0.0]))
+
+    def evaluate(self):
+        return {}
+
+    def _get_obs_extra(self, info: dict):
+        return {}
