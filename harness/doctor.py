@@ -186,7 +186,7 @@ def _run_child(name: str) -> None:
     except ImportError as e:
         result = CheckResult(name, False, "missing", f"{type(e).__name__}: {e}", SETUP_FIX)
     except Exception as e:  # noqa: BLE001 - the doctor reports every failure
-        fix = VULKAN_FIX if "render" in str(e).lower() or "vulkan" in str(e).lower() else SETUP_FIX
+        fix = VULKAN_FIX if name in ("vulkan", "render") or "vulkan" in str(e).lower() else SETUP_FIX
         result = CheckResult(name, False, "", f"{type(e).__name__}: {e}", fix)
     result.seconds = time.perf_counter() - t0
     print("DOCTOR-RESULT " + json.dumps(dataclasses.asdict(result)), flush=True)

@@ -17,7 +17,7 @@ import dataclasses
 import numpy as np
 
 ROBOT_BASE_X = -0.52  # m, Panda base behind the task origin (TASKS.md)
-WORKSPACE_LOOK_AT = (0.0, 0.0, 0.10)  # m, what the shoulder cameras look at
+WORKSPACE_LOOK_AT = (0.10, 0.0, 0.05)  # m, what the shoulder cameras look at
 
 CAMERA_NAMES = ("left_shoulder", "right_shoulder", "wrist", "front")
 HIVEFORMER_CAMERAS = ("left_shoulder", "right_shoulder", "wrist")  # the paper's 3 views
@@ -41,8 +41,8 @@ class StaticCamera:
 
 
 STATIC_CAMERAS = {
-    "left_shoulder": StaticCamera("left_shoulder", (ROBOT_BASE_X - 0.05, 0.45, 0.75), WORKSPACE_LOOK_AT),
-    "right_shoulder": StaticCamera("right_shoulder", (ROBOT_BASE_X - 0.05, -0.45, 0.75), WORKSPACE_LOOK_AT),
+    "left_shoulder": StaticCamera("left_shoulder", (ROBOT_BASE_X + 0.17, 0.50, 0.80), WORKSPACE_LOOK_AT),
+    "right_shoulder": StaticCamera("right_shoulder", (ROBOT_BASE_X + 0.17, -0.50, 0.80), WORKSPACE_LOOK_AT),
     "front": StaticCamera("front", (1.05, 0.0, 0.55), (-0.15, 0.0, 0.20)),
 }
 

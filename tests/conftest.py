@@ -1,0 +1,27 @@
+import os
+
+import pytest
+
+os.environ.setdefault("HF_HUB_OFFLINE", "1")
+
+
+@pytest.fixture(scope="session")
+def probe_observation():
+    """One rendered frame of the calibration scene from all four rig cameras."""
+    import gymnasium as gym
+
+    import tasks.probe  # noqa: F401
+    from harness.observation import rig_observation
+    from tasks import rig
+
+    env = gym.make("ProbeBox-v0", obs_mode="rgb+depth+segmentation", resolution=128)
+    obs, _ = env.reset(seed=0)
+    u = env.unwrapped
+    box_id = next(k for k, v in u.segmentation_id_map.items() if getattr(v, "name", "") == "probe_box")
+    out = rig_observation(obs, rig.CAMERA_NAMES)
+    out["box_id"] = box_id
+    out["table_id"] = next(k for k, v in u.segmentation_id_map.items() if getattr(v, "name", "") == "table")
+    out["box_pose"] = u.box_pose()
+    out["box_half_size"] = u.BOX_HALF_SIZE
+    env.close()
+    return out
