@@ -26,3 +26,90 @@ def panda_planner(joint_vel_scale: float = 0.9, joint_acc_scale: float = 0.9):
     planner.joint_vel_limits = np.asarray(planner.joint_vel_limits) * joint_vel_scale
     planner.joint_acc_limits = np.asarray(planner.joint_acc_limits) * joint_acc_scale
     return planner
+
+
+def scene_obstacles(task, ignore=()):
+    """(name, fcl geometry, world pose) for every collision shape in the scene except the
+    robot's and those of entities (or articulations) whose name is in `ignore`."""
+    import sapien.physx as physx
+    from mplib.pymp.collision_detection import fcl
+
+    import sapien
+
+    robot_art = task.agent.robot._objs[0]
+    objects = []
+    for entity in task.scene.sub_scenes[0].entities:
+        name = entity.name.split("_", 1)[1] if entity.name.startswith("scene-") else entity.name
+        if name in ignore:
+            continue
+        for comp in entity.components:
+            if not isinstance(comp, physx.PhysxRigidBaseComponent):
+                continue
+            if isinstance(comp, physx.PhysxArticulationLinkComponent) and comp.articulation == robot_art:
+                continue
+            if isinstance(comp, physx.PhysxArticulationLinkComponent) and comp.articulation.name.split("_", 1)[-1] in ignore:
+                continue
+            for i, shape in enumerate(comp.get_collision_shapes()):
+                world = entity.pose * shape.local_pose
+                if isinstance(shape, physx.PhysxCollisionShapeBox):
+                    geom = fcl.Box(*(2 * shape.half_size))
+                elif isinstance(shape, physx.PhysxCollisionShapeSphere):
+                    geom = fcl.Sphere(shape.radius)
+                elif isinstance(shape, physx.PhysxCollisionShapeCylinder):
+                    # SAPIEN cylinders run along local x, fcl's along z
+                    from scipy.spatial.transform import Rotation
+
+                    geom = fcl.Cylinder(shape.radius, 2 * shape.half_length)
+                    world = world * sapien.Pose(q=Rotation.from_euler("y", 90, degrees=True).as_quat()[[3, 0, 1, 2]])
+                elif isinstance(shape, physx.PhysxCollisionShapeCapsule):
+                    geom = fcl.Capsule(shape.radius, 2 * shape.half_length)
+                else:
+                    continue  # planes (the floor) and meshes are not obstacles here
+                if name == "table":
+                    # the Panda's base stands on the table: lower the planning copy of the
+                    # table by 5 mm so the start state is not a collision
+                    world = sapien.Pose(p=world.p - [0.0, 0.0, 0.005], q=world.q)
+                objects.append((f"{name}/{i}", geom, world))
+    return objects
+
+
+def plan_to_pose(planner, task, qpos, goal_world, dt: float, ignore=()):
+    """A collision-aware joint path from `qpos` to the TCP pose `goal_world`, returned as
+    TCP poses in the world (one per control step). Raises ExpertFailure('planner_failed')."""
+    import numpy as np
+    import sapien
+
+    from tasks.expert import ExpertFailure
+
+    root = task.agent.robot.pose
+    root = sapien.Pose(p=root.p[0].cpu().numpy(), q=root.q[0].cpu().numpy())
+    goal = sapien.Pose(p=goal_world[:3], q=goal_world[3:])
+    goal_base = root.inv() * goal
+    # the planner's world is the robot base frame: move the obstacles there
+    for name in list(planner.planning_world.get_normal_object_names()):
+        planner.remove_normal_object(name)
+    from mplib.pymp.collision_detection import fcl
+
+    for name, geom, world in scene_obstacles(task, ignore=tuple(ignore) + tuple(getattr(task, "PLANNER_IGNORE", ()))):
+        p = root.inv() * world
+        planner.set_normal_object(name, fcl.CollisionObject(geom, p.p, p.q))
+    goal_vec = np.concatenate([goal_base.p, goal_base.q])
+    result = planner.plan_qpos_to_pose(goal_vec, qpos, time_step=dt, planning_time=2.0)
+    if result["status"] != "Success":
+        result = planner.plan_screw(goal_vec, qpos, time_step=dt)
+        if result["status"] != "Success":
+            raise ExpertFailure("planner_failed", f"no plan to {np.round(goal_world, 3).tolist()}: {result['status']}")
+    model = planner.robot.get_pinocchio_model()
+    full = np.array(qpos, dtype=np.float64)
+    poses = []
+    for q in result["position"]:
+        full[: len(q)] = q
+        model.compute_forward_kinematics(full)
+        p = model.get_link_pose(planner.move_group_link_id)  # base frame, xyz + wxyz
+        w = root * sapien.Pose(p=p[:3], q=p[3:])
+        poses.append(np.concatenate([w.p, w.q if w.q[0] >= 0 else -w.q]))
+    # end exactly on the requested goal (FK of the last joint state is within IK tolerance)
+    if poses:
+        poses[-1] = np.asarray(goal_world, dtype=np.float64)
+    return poses
+

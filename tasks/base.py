@@ -7,6 +7,8 @@ A task subclasses `RigTask`, adds its objects in `_load_scene` (after calling
 
 from __future__ import annotations
 
+import zlib
+
 import numpy as np
 import sapien
 import torch
@@ -25,13 +27,28 @@ PANDA_REST_QPOS = np.array([0.0, np.pi / 8, 0.0, -5 * np.pi / 8, 0.0, 3 * np.pi 
 
 
 class RigTask(BaseEnv):
-    """Base of all tasks. Keyword arguments beyond ManiSkill's:
+    """Base of all tasks. A task sets the class attributes below and implements
+    `_load_scene`, `_initialize_episode` (drawing from `self.rng`), `evaluate` (exact
+    success test, a dict with a boolean "success"), `expert()` and `failure_detail()`.
+
+    Reset with `env.reset(seed=s, options={"variation": v})`: the initial state is a pure
+    function of (task, variation, seed).
+
+    Keyword arguments beyond ManiSkill's:
 
     resolution: square image size of every rig camera (rig.RESOLUTIONS per preset).
     camera_perturb_seed: if set, the shoulder cameras are turned as in paper Table 4,
         by angles drawn from this seed (the harness passes the episode seed).
     cameras: which rig cameras to render (default: all four).
     """
+
+    NAME = ""  # task name, e.g. "wipe_desk"
+    GROUP = ""  # "A" (paper Table 1) or "B" (paper Table 2, continuous interaction)
+    # One list of instruction templates per variation (the variation index is the key).
+    VARIATIONS: tuple[tuple[str, ...], ...] = ()
+    CONTROL_STEP_BUDGET = 600  # control steps (20 Hz) before an episode is a timeout
+    MACRO_STEP_BUDGET = 10  # policy calls before an episode is a timeout
+    PLANNER_IGNORE: tuple[str, ...] = ()  # entities the free-move planner may touch
 
     SUPPORTED_ROBOTS = ["panda"]
     SUPPORTED_REWARD_MODES = ["none", "sparse"]
@@ -51,7 +68,43 @@ class RigTask(BaseEnv):
         self.camera_perturb_seed = camera_perturb_seed
         self.camera_names = tuple(cameras)
         kwargs.setdefault("reward_mode", "none")
+        kwargs.setdefault("control_mode", "pd_ee_pose")  # harness.control.CONTROL_MODE
         super().__init__(*args, robot_uids=robot_uids, **kwargs)
+
+    # -- episodes --------------------------------------------------------------------
+    def reset(self, seed=None, options=None):
+        options = dict(options or {})
+        if isinstance(seed, (list, tuple)):  # ManiSkill's own first reset passes a list
+            seed = seed[0]
+        variation = int(options.get("variation", 0))
+        if not 0 <= variation < len(self.VARIATIONS):
+            raise ValueError(
+                f"{self.NAME}: unknown variation {variation}; it has variations 0..{len(self.VARIATIONS) - 1}"
+            )
+        if seed is None:
+            raise ValueError(f"{self.NAME}: reset needs an episode seed (the initial state is a function of it)")
+        self.variation = variation
+        self.episode_seed = int(seed)
+        self.rng = np.random.default_rng([zlib.crc32(self.NAME.encode()), variation, int(seed)])
+        self.instruction = self.VARIATIONS[variation][int(self.rng.integers(len(self.VARIATIONS[variation])))]
+        return super().reset(seed=int(seed), options=options)
+
+    def get_obs(self, info=None, unflattened: bool = False):
+        # Between macro steps the harness steps physics without rendering (EVALUATION.md):
+        # it sets skip_observation and calls get_obs() itself when the policy needs a view.
+        if getattr(self, "skip_observation", False):
+            return {}
+        return super().get_obs(info, unflattened)
+
+    def is_success(self) -> bool:
+        return bool(np.asarray(self.evaluate()["success"]).reshape(-1)[0])
+
+    def failure_detail(self) -> str:
+        """Why the success test does not hold right now (for failure reports)."""
+        return ""
+
+    def expert(self):
+        raise NotImplementedError(f"{type(self).__name__} has no scripted expert")
 
     # -- sensors -----------------------------------------------------------------------
     @property

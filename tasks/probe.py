@@ -14,6 +14,8 @@ from tasks.base import RigTask
 
 @register_env("ProbeBox-v0", max_episode_steps=50)
 class ProbeBox(RigTask):
+    NAME = "probe_box"
+    VARIATIONS = (("calibration scene",),)
     BOX_HALF_SIZE = (0.06, 0.04, 0.03)  # m
     BOX_POSITION = (0.05, 0.03, 0.03)  # m, resting on the table
     BOX_YAW = np.deg2rad(25.0)

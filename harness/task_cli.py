@@ -1,0 +1,133 @@
+"""`harness tasks list | check`: the suite, and the scripted experts' success per task."""
+
+from __future__ import annotations
+
+import collections
+import json
+import statistics
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from tasks import registry
+
+
+def list_tasks() -> list[dict]:
+    out = []
+    for name in registry.TASK_MODULES:
+        if name not in registry.built_tasks():
+            out.append({"name": name, "built": False})
+            continue
+        cls = registry.task_class(name)
+        out.append({
+            "name": name,
+            "built": True,
+            "group": cls.GROUP,
+            "env_id": registry.env_id(name),
+            "variations": [list(v) for v in cls.VARIATIONS],
+            "control_step_budget": cls.CONTROL_STEP_BUDGET,
+        })
+    return out
+
+
+def save_frames(env, out_dir: Path, tag: str) -> list[str]:
+    from PIL import Image
+
+    from harness.observation import rig_observation
+
+    task = env.unwrapped
+    task.skip_observation = False
+    obs = task.get_obs()
+    task.skip_observation = True
+    o = rig_observation(obs, task.camera_names)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    paths = []
+    for name, img in zip(o["cameras"], o["images"]):
+        p = out_dir / f"{task.NAME}_{tag}_{name}.png"
+        Image.fromarray(img).save(p)
+        paths.append(str(p))
+    return paths
+
+
+def check(task: str, episodes: int, seed_start: int | None, variation: int | None, render_out: str | None) -> dict:
+    from tasks.expert import ExpertRunner
+
+    cls = registry.task_class(task)
+    if variation is not None:
+        registry.check_variation(task, variation)
+    seed_start = registry.TEST_SEED_START if seed_start is None else seed_start
+    obs_mode = "rgb+depth+segmentation" if render_out else "none"
+    env, _ = registry.make_env(task, obs_mode=obs_mode)
+    env.unwrapped.skip_observation = True
+    successes, failures, seconds, rows = 0, collections.Counter(), [], []
+    frames = []
+    try:
+        for ep in range(episodes):
+            seed = seed_start + ep
+            v = variation if variation is not None else ep % len(cls.VARIATIONS)
+            env.reset(seed=seed, options={"variation": v})
+            if render_out and ep == 0:
+                frames += save_frames(env, Path(render_out), "first")
+            result = ExpertRunner(env).run()
+            if render_out and ep == 0:
+                frames += save_frames(env, Path(render_out), "last")
+            seconds.append(result.seconds)
+            if result.success_once:
+                successes += 1
+            else:
+                failures[result.failure_reason] += 1
+            rows.append({"seed": seed, "variation": v, "success": result.success_once, "failure_reason": result.failure_reason,
+                         "detail": result.detail, "control_steps": result.control_steps, "seconds": round(result.seconds, 2)})
+            print(f"  {task} seed {seed} var {v}: {'ok' if result.success_once else 'FAIL ' + str(result.failure_reason) + ' ' + result.detail}"
+                  f" ({result.control_steps} steps, {result.seconds:.1f} s)", file=sys.stderr, flush=True)
+    finally:
+        env.close()
+    return {
+        "task": task,
+        "episodes": episodes,
+        "successes": successes,
+        "success_rate": successes / episodes if episodes else 0.0,
+        "failures": dict(failures),
+        "seconds_per_episode": statistics.mean(seconds) if seconds else 0.0,
+        "seed_start": seed_start,
+        "frames": frames,
+        "per_episode": rows,
+    }
+
+
+def main(args) -> int:
+    if args.tasks_command == "list":
+        rows = list_tasks()
+        if args.json:
+            print(json.dumps(rows))
+        else:
+            for r in rows:
+                if not r["built"]:
+                    print(f"{r['name']:<26} (not built yet)")
+                    continue
+                print(f"{r['name']:<26} group {r['group']}  {len(r['variations'])} variation(s)")
+                for i, v in enumerate(r["variations"]):
+                    print(f"    {i}: {v[0]!r}" + (f" (+{len(v) - 1} phrasings)" if len(v) > 1 else ""))
+        return 0
+    if args.tasks_command == "check":
+        if args.episodes < 1:
+            print("--episodes must be at least 1", file=sys.stderr)
+            return 2
+        try:
+            summary = check(args.task, args.episodes, args.seed_start, args.variation, args.render_out)
+        except (KeyError, ValueError) as e:
+            print(f"error: {e.args[0] if e.args else e}", file=sys.stderr)
+            return 2
+        if args.json:
+            print(json.dumps({k: v for k, v in summary.items() if k != "per_episode"} | {"per_episode": summary["per_episode"]}))
+        else:
+            s = summary
+            print(f"{s['task']}: expert success {s['successes']}/{s['episodes']} = {s['success_rate']:.0%}, "
+                  f"{s['seconds_per_episode']:.1f} s per episode (seeds from {s['seed_start']})")
+            for reason, n in sorted(s["failures"].items()):
+                print(f"    failed: {reason} x{n}")
+            for f in s["frames"]:
+                print(f"    wrote {f}")
+        return 0
+    raise AssertionError(args.tasks_command)

@@ -1,0 +1,242 @@
+"""Scripted experts: the RLBench waypoint sequence of a task turned into dense
+end-effector pose targets (the action space the policies use, harness/control.py).
+
+A task's `expert()` is a generator of segments; the runner executes each one against the
+live simulation and hands the next `expert()` step the state it reached, so an expert can
+look at where things actually are (a grasped handle, an opened door) before its next move.
+
+Segment kinds, as TASKS.md prescribes:
+- `Plan(pose)`: a free move, planned collision-aware by mplib (RRTConnect, the scene's
+  boxes as obstacles), the joint path turned into end-effector poses by forward kinematics;
+- `Line(pose)`: a straight Cartesian move (pre-grasp to grasp, lifts, pulls, pushes);
+- `Arc(pivot, axis, angle)`: the hand rotating with a hinged part about its axis;
+- `Grip(openness)`: hold the pose and open/close the gripper.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from typing import Iterator
+
+import numpy as np
+from scipy.spatial.transform import Rotation, Slerp
+
+from harness import control
+
+LINEAR_SPEED = 0.20  # m/s, Cartesian moves
+CONTACT_SPEED = 0.08  # m/s, moves in contact (pushes, pulls, wipes)
+ANGULAR_SPEED = 1.2  # rad/s
+SETTLE_STEPS = 5  # control steps held after every segment (the arm stops: a keyframe)
+GRIP_STEPS = 10  # control steps to open or close the gripper
+
+
+class ExpertFailure(Exception):
+    """The expert could not carry out its plan; `reason` is a failure reason."""
+
+    def __init__(self, reason: str, detail: str = ""):
+        super().__init__(f"{reason}: {detail}" if detail else reason)
+        self.reason = reason
+        self.detail = detail
+
+
+@dataclasses.dataclass
+class Plan:
+    pose: np.ndarray
+    gripper: float | None = None  # None: keep the current openness
+
+
+@dataclasses.dataclass
+class Line:
+    pose: np.ndarray
+    gripper: float | None = None
+    speed: float = LINEAR_SPEED
+
+
+@dataclasses.dataclass
+class Arc:
+    pivot: np.ndarray  # a point on the hinge axis (world)
+    axis: np.ndarray  # hinge axis (world, unit)
+    angle: float  # radians, right-handed about axis
+    gripper: float | None = None
+    speed: float = CONTACT_SPEED
+
+
+@dataclasses.dataclass
+class Grip:
+    openness: float
+    steps: int = GRIP_STEPS
+
+
+@dataclasses.dataclass
+class Path:
+    """An explicit dense list of poses (e.g. a wiping pattern), followed at `speed`."""
+
+    poses: list
+    gripper: float | None = None
+    speed: float = CONTACT_SPEED
+
+
+def pose(p, q_wxyz) -> np.ndarray:
+    return np.concatenate([np.asarray(p, float), np.asarray(q_wxyz, float)])
+
+
+def rot(pose_: np.ndarray) -> Rotation:
+    return control.quat_wxyz_to_rotation(pose_[3:])
+
+
+def with_rotation(p, r: Rotation) -> np.ndarray:
+    return pose(p, control.rotation_to_quat_wxyz(r))
+
+
+def interpolate(start: np.ndarray, goal: np.ndarray, dt: float, speed: float) -> list[np.ndarray]:
+    """Poses from start (excluded) to goal (included), position linear and rotation slerp,
+    paced so neither LINEAR speed nor ANGULAR_SPEED is exceeded."""
+    dist = np.linalg.norm(goal[:3] - start[:3])
+    r0, r1 = rot(start), rot(goal)
+    ang = (r0.inv() * r1).magnitude()
+    n = max(1, int(np.ceil(max(dist / (speed * dt), ang / (ANGULAR_SPEED * dt)))))
+    slerp = Slerp([0.0, 1.0], Rotation.concatenate([r0, r1]))
+    out = []
+    for i in range(1, n + 1):
+        s = i / n
+        out.append(with_rotation(start[:3] + s * (goal[:3] - start[:3]), slerp([s])[0]))
+    return out
+
+
+def arc_poses(start: np.ndarray, pivot, axis, angle: float, dt: float, speed: float) -> list[np.ndarray]:
+    """The hand pose rotated rigidly about a hinge axis, in steps no faster than `speed`."""
+    pivot, axis = np.asarray(pivot, float), np.asarray(axis, float) / np.linalg.norm(axis)
+    radius = np.linalg.norm(np.cross(start[:3] - pivot, axis))
+    n = max(1, int(np.ceil(max(abs(angle) * radius / (speed * dt), abs(angle) / (ANGULAR_SPEED * dt)))))
+    r0 = rot(start)
+    out = []
+    for i in range(1, n + 1):
+        turn = Rotation.from_rotvec(axis * angle * i / n)
+        out.append(with_rotation(pivot + turn.apply(start[:3] - pivot), turn * r0))
+    return out
+
+
+@dataclasses.dataclass
+class ExpertResult:
+    success_once: bool
+    success_at_end: bool
+    failure_reason: str | None
+    detail: str
+    control_steps: int
+    seconds: float
+    trajectory: dict  # per control step: tcp pose, gripper, qpos, qvel, action
+
+
+class ExpertRunner:
+    """Executes a task's expert in its environment and records what happened."""
+
+    def __init__(self, env, max_control_steps: int | None = None):
+        self.env = env
+        self.task = env.unwrapped
+        self.dt = 1.0 / self.task.control_freq
+        self.max_steps = max_control_steps or self.task.CONTROL_STEP_BUDGET
+        self.steps = 0
+        self.success_once = False
+        self.target_gripper = control.gripper_openness(env)
+        self.record = {"tcp_pose": [], "gripper": [], "qpos": [], "qvel": [], "action": [], "gripper_target": []}
+        self._planner = None
+        self.on_step = None  # optional callback(runner) after every control step
+
+    # -- bookkeeping -------------------------------------------------------------------
+    def _log_state(self, action=None):
+        robot = self.task.agent.robot
+        self.record["tcp_pose"].append(control.tcp_pose(self.env))
+        self.record["gripper"].append(control.gripper_openness(self.env))
+        self.record["qpos"].append(control._np(robot.get_qpos())[0])
+        self.record["qvel"].append(control._np(robot.get_qvel())[0])
+        self.record["gripper_target"].append(self.target_gripper)
+        self.record["action"].append(np.zeros(8) if action is None else action)
+
+    def step_to(self, target_pose: np.ndarray, gripper: float | None = None):
+        if gripper is not None:
+            self.target_gripper = gripper
+        if self.steps >= self.max_steps:
+            raise ExpertFailure("timeout", f"control step budget {self.max_steps} exhausted")
+        action = control.ee_action(self.env, target_pose, self.target_gripper)
+        self.env.step(action)
+        self.steps += 1
+        state = control._np(self.task.agent.robot.get_qpos())
+        if not np.all(np.isfinite(state)):
+            raise ExpertFailure("sim_unstable", "non-finite robot state")
+        if self.task.is_success():
+            self.success_once = True
+        self._log_state(np.concatenate([target_pose, [self.target_gripper]]))
+        if self.on_step is not None:
+            self.on_step(self)
+
+    def hold(self, steps: int, pose_: np.ndarray | None = None, gripper: float | None = None):
+        target = self.commanded if pose_ is None else pose_
+        for _ in range(steps):
+            self.step_to(target, gripper)
+
+    # -- segments ----------------------------------------------------------------------
+    def planner(self):
+        if self._planner is None:
+            from harness.planner import panda_planner
+
+            self._planner = panda_planner()
+        return self._planner
+
+    def planned_poses(self, goal: np.ndarray) -> list[np.ndarray]:
+        from harness.planner import plan_to_pose
+
+        qpos = control._np(self.task.agent.robot.get_qpos())[0]
+        return plan_to_pose(self.planner(), self.task, qpos, goal, self.dt)
+
+    def run_segment(self, seg):
+        if isinstance(seg, Grip):
+            self.hold(seg.steps, gripper=seg.openness)
+            return
+        if isinstance(seg, Plan):
+            poses = self.planned_poses(seg.pose)
+        elif isinstance(seg, Line):
+            poses = interpolate(self.commanded, seg.pose, self.dt, seg.speed)
+        elif isinstance(seg, Arc):
+            poses = arc_poses(self.commanded, seg.pivot, seg.axis, seg.angle, self.dt, seg.speed)
+        elif isinstance(seg, Path):
+            poses = []
+            start = self.commanded
+            for p in seg.poses:
+                poses += interpolate(start, p, self.dt, seg.speed)
+                start = p
+        else:
+            raise TypeError(f"unknown expert segment {seg!r}")
+        gripper = getattr(seg, "gripper", None)
+        for p in poses:
+            self.step_to(p, gripper)
+        self.commanded = poses[-1] if poses else self.commanded
+        self.hold(SETTLE_STEPS)
+
+    def run(self) -> ExpertResult:
+        t0 = time.perf_counter()
+        self.commanded = control.tcp_pose(self.env)
+        self._log_state()
+        reason, detail = None, ""
+        try:
+            plan: Iterator = self.task.expert()
+            for seg in plan:
+                self.run_segment(seg)
+                if isinstance(seg, (Plan, Line, Arc, Path)):
+                    self.commanded = self.commanded
+            self.hold(SETTLE_STEPS)
+        except ExpertFailure as e:
+            reason, detail = e.reason, e.detail
+        success_at_end = bool(self.task.is_success())
+        self.success_once = self.success_once or success_at_end
+        if reason is None and not self.success_once:
+            reason, detail = "not_solved", self.task.failure_detail()
+        return ExpertResult(
+            success_once=self.success_once,
+            success_at_end=success_at_end,
+            failure_reason=None if self.success_once else reason,
+            detail=detail,
+            control_steps=self.steps,
+            seconds=time.perf_counter() - t0,
+            trajectory={k: np.asarray(v) for k, v in self.record.items()},
+        )

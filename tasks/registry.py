@@ -1,0 +1,69 @@
+"""The task suite's one source of truth: which tasks exist, their groups, variations and
+env ids, and the disjoint seed ranges of training demos and test episodes."""
+
+from __future__ import annotations
+
+import importlib
+
+# Seed ranges (EVALUATION.md: demos and test episodes never share a seed).
+TRAIN_SEED_START = 0  # demos
+VALID_SEED_START = 500_000  # validation split, drawn from the demo side
+TEST_SEED_START = 1_000_000  # evaluation episodes
+
+# task name -> module under tasks/ that defines and registers it
+TASK_MODULES = {
+    "wipe_desk": "tasks.wipe_desk",
+    "open_fridge": "tasks.open_fridge",
+    "put_cup_in_cabinet": "tasks.put_cup_in_cabinet",
+    "open_oven": "tasks.open_oven",
+    "close_door": "tasks.close_door",
+    "open_box": "tasks.open_box",
+    "unplug_charger": "tasks.unplug_charger",
+    "take_frame_off_hanger": "tasks.take_frame_off_hanger",
+    "put_books_on_bookshelf": "tasks.put_books_on_bookshelf",
+    "take_shoes_out_of_box": "tasks.take_shoes_out_of_box",
+}
+
+
+def env_id(task: str) -> str:
+    return f"rlb_{task}-v0"
+
+
+def built_tasks() -> list[str]:
+    """Tasks whose module exists (the suite is built up issue by issue)."""
+    out = []
+    for name, module in TASK_MODULES.items():
+        if importlib.util.find_spec(module) is not None:
+            out.append(name)
+    return out
+
+
+def task_class(task: str):
+    """The task's env class (importing its module registers the env id)."""
+    if task not in TASK_MODULES:
+        raise KeyError(f"unknown task {task!r}; the suite has {sorted(TASK_MODULES)}")
+    if task not in built_tasks():
+        raise KeyError(f"task {task!r} is not built yet; built tasks: {built_tasks()}")
+    module = importlib.import_module(TASK_MODULES[task])
+    return module.TASK
+
+
+def make_env(task: str, obs_mode: str = "none", resolution: int | None = None, camera_perturb_seed=None, **kwargs):
+    import gymnasium as gym
+
+    from tasks import rig
+
+    cls = task_class(task)
+    return gym.make(
+        env_id(task),
+        obs_mode=obs_mode,
+        resolution=resolution or rig.RESOLUTIONS["cpu"],
+        camera_perturb_seed=camera_perturb_seed,
+        **kwargs,
+    ), cls
+
+
+def check_variation(task: str, variation: int) -> None:
+    cls = task_class(task)
+    if not 0 <= variation < len(cls.VARIATIONS):
+        raise ValueError(f"{task}: unknown variation {variation}; it has variations 0..{len(cls.VARIATIONS) - 1}")
