@@ -94,7 +94,22 @@ def plan_to_pose(planner, task, qpos, goal_world, dt: float, ignore=()):
         p = root.inv() * world
         planner.set_normal_object(name, fcl.CollisionObject(geom, p.p, p.q))
     goal_vec = np.concatenate([goal_base.p, goal_base.q])
-    result = planner.plan_qpos_to_pose(goal_vec, qpos, time_step=dt, planning_time=2.0)
+    # IK with many restarts and a 2 mm tolerance (the controller closes the rest), then the
+    # solution nearest the current joints; then RRTConnect in joint space.
+    status, solutions = planner.IK(goal_vec, qpos, n_init_qpos=40, threshold=2e-3)
+    if not solutions:
+        raise ExpertFailure("ik_failed", f"no joint solution for {np.round(goal_world, 3).tolist()}: {status}")
+    arm = len(planner.move_group_joint_indices)
+    lim = np.asarray(planner.joint_limits)[:arm]
+
+    def score(s):
+        # prefer room to move (distance to the nearest joint limit), then short paths
+        s = np.asarray(s)[:arm]
+        margin = np.min(np.minimum(s - lim[:, 0], lim[:, 1] - s))
+        return min(margin, 0.6) - 0.05 * np.linalg.norm(s - qpos[:arm])
+
+    solutions = sorted(solutions, key=score, reverse=True)
+    result = planner.plan_qpos_to_qpos(solutions[:5], qpos, time_step=dt, planning_time=2.0)
     if result["status"] != "Success":
         result = planner.plan_screw(goal_vec, qpos, time_step=dt)
         if result["status"] != "Success":

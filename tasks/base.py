@@ -96,6 +96,12 @@ class RigTask(BaseEnv):
             return {}
         return super().get_obs(info, unflattened)
 
+    def tcp_pose(self) -> np.ndarray:
+        """The end-effector (TCP) pose in the world, [x, y, z, qw, qx, qy, qz]."""
+        p = self.agent.tcp.pose
+        out = np.concatenate([p.p[0].cpu().numpy(), p.q[0].cpu().numpy()]).astype(np.float64)
+        return out if out[3] >= 0 else np.concatenate([out[:3], -out[3:]])
+
     def is_success(self) -> bool:
         return bool(np.asarray(self.evaluate()["success"]).reshape(-1)[0])
 

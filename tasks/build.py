@@ -63,3 +63,36 @@ def hinge_frame(axis: str) -> sapien.Pose:
     if axis == "z":
         return sapien.Pose(q=quat_wxyz(Rotation.from_euler("y", -90, degrees=True)))
     raise ValueError(f"axis must be x, y or z, got {axis!r}")
+
+
+def link_box(link_builder, half_size, rgb, pose=None, density=500.0):
+    """Add a box (collision + visual) to a link builder, in the link's frame."""
+    pose = pose or sapien.Pose()
+    link_builder.add_box_collision(pose=pose, half_size=list(half_size), density=density)
+    link_builder.add_box_visual(pose=pose, half_size=list(half_size), material=material(rgb))
+
+
+# A revolute joint turns about its frame's local x: these frames make it turn about the
+# named axis of the parent (right-handed, positive angle).
+AXIS_FRAME = {
+    "x": [1.0, 0.0, 0.0, 0.0],
+    "y": quat_wxyz(Rotation.from_euler("z", 90, degrees=True)),
+    "z": quat_wxyz(Rotation.from_euler("y", -90, degrees=True)),
+}
+
+
+def joint_frames(position, axis: str):
+    """(pose_in_parent, pose_in_child) for a joint at `position` of the parent frame whose
+    child link frame is the parent's frame moved to `position` (same orientation)."""
+    q = AXIS_FRAME[axis]
+    return sapien.Pose(p=list(position), q=q), sapien.Pose(q=q)
+
+
+def pose_to_world(frame: sapien.Pose, local_p, local_r: Rotation | None = None) -> np.ndarray:
+    """A pose given in a task frame, as [xyz, wxyz] in the world."""
+    r_frame = Rotation.from_quat([frame.q[1], frame.q[2], frame.q[3], frame.q[0]])
+    p = np.asarray(frame.p) + r_frame.apply(local_p)
+    r = r_frame * (local_r or Rotation.identity())
+    x, y, z, w = r.as_quat()
+    q = np.array([w, x, y, z])
+    return np.concatenate([p, q if q[0] >= 0 else -q])

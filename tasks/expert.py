@@ -89,6 +89,11 @@ def with_rotation(p, r: Rotation) -> np.ndarray:
     return pose(p, control.rotation_to_quat_wxyz(r))
 
 
+def retreat(pose_: np.ndarray, distance: float) -> np.ndarray:
+    """The pose moved back along its own approach axis (the TCP's -z)."""
+    return pose(pose_[:3] - rot(pose_).apply([0.0, 0.0, distance]), pose_[3:])
+
+
 def interpolate(start: np.ndarray, goal: np.ndarray, dt: float, speed: float) -> list[np.ndarray]:
     """Poses from start (excluded) to goal (included), position linear and rotation slerp,
     paced so neither LINEAR speed nor ANGULAR_SPEED is exceeded."""
