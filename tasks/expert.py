@@ -60,6 +60,9 @@ class Arc:
     angle: float  # radians, right-handed about axis
     gripper: float | None = None
     speed: float = CONTACT_SPEED
+    # how much of the part's rotation the hand takes on (1 = rigidly with the part; less
+    # when the hand cages a round handle that turns between the fingers)
+    hand_turn: float = 1.0
 
 
 @dataclasses.dataclass
@@ -109,8 +112,9 @@ def interpolate(start: np.ndarray, goal: np.ndarray, dt: float, speed: float) ->
     return out
 
 
-def arc_poses(start: np.ndarray, pivot, axis, angle: float, dt: float, speed: float) -> list[np.ndarray]:
-    """The hand pose rotated rigidly about a hinge axis, in steps no faster than `speed`."""
+def arc_poses(start: np.ndarray, pivot, axis, angle: float, dt: float, speed: float, hand_turn: float = 1.0) -> list[np.ndarray]:
+    """The hand carried about a hinge axis, in steps no faster than `speed`; its orientation
+    turns by `hand_turn` times the part's rotation."""
     pivot, axis = np.asarray(pivot, float), np.asarray(axis, float) / np.linalg.norm(axis)
     radius = np.linalg.norm(np.cross(start[:3] - pivot, axis))
     n = max(1, int(np.ceil(max(abs(angle) * radius / (speed * dt), abs(angle) / (ANGULAR_SPEED * dt)))))
@@ -118,7 +122,8 @@ def arc_poses(start: np.ndarray, pivot, axis, angle: float, dt: float, speed: fl
     out = []
     for i in range(1, n + 1):
         turn = Rotation.from_rotvec(axis * angle * i / n)
-        out.append(with_rotation(pivot + turn.apply(start[:3] - pivot), turn * r0))
+        hand = Rotation.from_rotvec(axis * angle * hand_turn * i / n)
+        out.append(with_rotation(pivot + turn.apply(start[:3] - pivot), hand * r0))
     return out
 
 
@@ -203,7 +208,7 @@ class ExpertRunner:
         elif isinstance(seg, Line):
             poses = interpolate(self.commanded, seg.pose, self.dt, seg.speed)
         elif isinstance(seg, Arc):
-            poses = arc_poses(self.commanded, seg.pivot, seg.axis, seg.angle, self.dt, seg.speed)
+            poses = arc_poses(self.commanded, seg.pivot, seg.axis, seg.angle, self.dt, seg.speed, seg.hand_turn)
         elif isinstance(seg, Path):
             poses = []
             start = self.commanded
