@@ -3,7 +3,10 @@ the scripted experts' free moves). Poses given to the planner are in the robot b
 
 from __future__ import annotations
 
+import contextlib
 import functools
+import os
+import sys
 
 PLANNER_MOVE_GROUP = "panda_hand_tcp"
 
@@ -26,6 +29,21 @@ def panda_planner(joint_vel_scale: float = 0.9, joint_acc_scale: float = 0.9):
     planner.joint_vel_limits = np.asarray(planner.joint_vel_limits) * joint_vel_scale
     planner.joint_acc_limits = np.asarray(planner.joint_acc_limits) * joint_acc_scale
     return planner
+
+
+@contextlib.contextmanager
+def stdout_to_stderr():
+    """mplib's C++ core prints to the process's stdout; send it to stderr so that `--json`
+    output stays one JSON object."""
+    sys.stdout.flush()
+    saved = os.dup(1)
+    try:
+        os.dup2(2, 1)
+        yield
+    finally:
+        sys.stdout.flush()
+        os.dup2(saved, 1)
+        os.close(saved)
 
 
 def scene_obstacles(task, ignore=()):
@@ -96,7 +114,8 @@ def plan_to_pose(planner, task, qpos, goal_world, dt: float, ignore=()):
     goal_vec = np.concatenate([goal_base.p, goal_base.q])
     # IK with many restarts and a 2 mm tolerance (the controller closes the rest), then the
     # solution nearest the current joints; then RRTConnect in joint space.
-    status, solutions = planner.IK(goal_vec, qpos, n_init_qpos=40, threshold=2e-3)
+    with stdout_to_stderr():
+        status, solutions = planner.IK(goal_vec, qpos, n_init_qpos=40, threshold=2e-3)
     if not solutions:
         raise ExpertFailure("ik_failed", f"no joint solution for {np.round(goal_world, 3).tolist()}: {status}")
     arm = len(planner.move_group_joint_indices)
@@ -109,9 +128,10 @@ def plan_to_pose(planner, task, qpos, goal_world, dt: float, ignore=()):
         return min(margin, 0.6) - 0.05 * np.linalg.norm(s - qpos[:arm])
 
     solutions = sorted(solutions, key=score, reverse=True)
-    result = planner.plan_qpos_to_qpos(solutions[:5], qpos, time_step=dt, planning_time=2.0)
-    if result["status"] != "Success":
-        result = planner.plan_screw(goal_vec, qpos, time_step=dt)
+    with stdout_to_stderr():
+        result = planner.plan_qpos_to_qpos(solutions[:5], qpos, time_step=dt, planning_time=2.0)
+        if result["status"] != "Success":
+            result = planner.plan_screw(goal_vec, qpos, time_step=dt)
         if result["status"] != "Success":
             raise ExpertFailure("planner_failed", f"no plan to {np.round(goal_world, 3).tolist()}: {result['status']}")
     model = planner.robot.get_pinocchio_model()

@@ -76,7 +76,7 @@ class CloseDoor(RigTask):
     def _initialize_episode(self, env_idx: torch.Tensor, options: dict):
         super()._initialize_episode(env_idx, options)
         rng = self.rng
-        self.frame = sapien.Pose(p=[rng.uniform(0.30, 0.36), rng.uniform(-0.30, -0.18), 0.0],
+        self.frame = sapien.Pose(p=[rng.uniform(0.31, 0.35), rng.uniform(-0.52, -0.47), 0.0],
                                  q=build.yaw_quat(rng.uniform(-np.deg2rad(10), np.deg2rad(10))))
         self.door.set_pose(self.frame)
         self.start_angle = float(rng.uniform(np.deg2rad(27), self.MAX_ANGLE))

@@ -4,6 +4,7 @@ env ids, and the disjoint seed ranges of training demos and test episodes."""
 from __future__ import annotations
 
 import importlib
+import importlib.util
 
 # Seed ranges (EVALUATION.md: demos and test episodes never share a seed).
 TRAIN_SEED_START = 0  # demos
