@@ -148,3 +148,27 @@ def plan_to_pose(planner, task, qpos, goal_world, dt: float, ignore=()):
         poses[-1] = np.asarray(goal_world, dtype=np.float64)
     return poses
 
+
+
+@functools.lru_cache(maxsize=1)
+def _shared_planner():
+    return panda_planner()
+
+
+def reach_margin(task, pose_world) -> float:
+    """How comfortably the Panda reaches a TCP pose: the largest distance to the nearest
+    joint limit (radians) over the IK solutions found, or -inf when none is found. Experts
+    use it to pick between equivalent grasps (e.g. a hand rolled by 180 degrees)."""
+    import numpy as np
+
+    planner = _shared_planner()
+    root = task.agent.robot.pose
+    goal = np.asarray(pose_world, dtype=np.float64).copy()
+    goal[:3] -= root.p[0].cpu().numpy()  # the robot base is not rotated in any task
+    qpos = task.agent.robot.get_qpos()[0].cpu().numpy()
+    with stdout_to_stderr():
+        _, solutions = planner.IK(goal, qpos, n_init_qpos=30, threshold=2e-3)
+    if not solutions:
+        return -np.inf
+    lim = np.asarray(planner.joint_limits)[:7]
+    return max(float(np.min(np.minimum(np.asarray(s)[:7] - lim[:, 0], lim[:, 1] - np.asarray(s)[:7]))) for s in solutions)
