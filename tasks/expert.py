@@ -44,6 +44,7 @@ class ExpertFailure(Exception):
 class Plan:
     pose: np.ndarray
     gripper: float | None = None  # None: keep the current openness
+    ignore: tuple[str, ...] = ()  # entities the plan may touch (e.g. the one held)
 
 
 @dataclasses.dataclass
@@ -193,18 +194,18 @@ class ExpertRunner:
             self._planner = panda_planner()
         return self._planner
 
-    def planned_poses(self, goal: np.ndarray) -> list[np.ndarray]:
+    def planned_poses(self, goal: np.ndarray, ignore=()) -> list[np.ndarray]:
         from harness.planner import plan_to_pose
 
         qpos = control._np(self.task.agent.robot.get_qpos())[0]
-        return plan_to_pose(self.planner(), self.task, qpos, goal, self.dt)
+        return plan_to_pose(self.planner(), self.task, qpos, goal, self.dt, ignore=ignore)
 
     def run_segment(self, seg):
         if isinstance(seg, Grip):
             self.hold(seg.steps, gripper=seg.openness)
             return
         if isinstance(seg, Plan):
-            poses = self.planned_poses(seg.pose)
+            poses = self.planned_poses(seg.pose, seg.ignore)
         elif isinstance(seg, Line):
             poses = interpolate(self.commanded, seg.pose, self.dt, seg.speed)
         elif isinstance(seg, Arc):
