@@ -116,14 +116,21 @@ class OpenOven(RigTask):
         axis = expert.rot(build.pose_to_world(self.frame, [0.0, 0.0, 0.0])).apply([0.0, -1.0, 0.0])
         yield expert.Arc(pivot=pivot, axis=axis, angle=self.PULL_ANGLE, hand_turn=0.0)
         yield expert.Grip(1.0)
-        # out of the handle, up, then press the door's inner face down near its top edge
+        # out of the handle, back in front of the door's top edge, up, over the door, then
+        # press its inner face down (explicit waypoints: a planned path from under the
+        # handle tended to sweep the door shut)
         yield expert.Line(expert.retreat(self.tcp_pose(), 0.06))
         a = self.door_angle()
+        h = self.DOOR_HEIGHT
+        edge_x, edge_z = -h * np.sin(a), self.FOOT + h * np.cos(a)
+        here = self.frame.inv() * sapien.Pose(p=self.tcp_pose()[:3])
+        yield expert.Line(to_world([edge_x - 0.15, here.p[1], here.p[2]]))
+        yield expert.Grip(0.0, steps=5)
+        yield expert.Line(to_world([edge_x - 0.15, 0.0, edge_z + 0.15], TOP_DOWN))
         top = self.DOOR_HEIGHT - 0.16  # along the door, from the hinge: clear of its top edge
         press_local = lambda ang, lift: np.array([-top * np.sin(ang) + self.DOOR_THICKNESS * np.cos(ang), 0.0,  # noqa: E731
                                                   self.FOOT + top * np.cos(ang) + lift])
-        yield expert.Grip(0.0, steps=5)
-        yield expert.Plan(to_world(press_local(a, 0.08), TOP_DOWN))  # over the door, not through it
+        yield expert.Line(to_world(press_local(a, 0.08), TOP_DOWN))
         yield expert.Line(to_world(press_local(a, 0.015), TOP_DOWN), speed=expert.CONTACT_SPEED)
         yield expert.Arc(pivot=pivot, axis=axis, angle=np.deg2rad(88.0) - a, hand_turn=0.0)
         yield expert.Line(self.tcp_pose() + np.r_[0.0, 0.0, 0.10, np.zeros(4)])
