@@ -1,0 +1,49 @@
+"""`harness tasks ...` end to end, as a user runs it."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from tasks import registry
+
+HARNESS = [sys.executable, "-m", "harness.cli"]
+
+
+def run(*args, timeout=600):
+    return subprocess.run(HARNESS + list(args), capture_output=True, text=True, timeout=timeout)
+
+
+def test_tasks_list_json():
+    out = run("tasks", "list", "--json")
+    assert out.returncode == 0, out.stderr
+    rows = json.loads(out.stdout)
+    assert [r["name"] for r in rows] == list(registry.TASK_MODULES)
+    by_name = {r["name"]: r for r in rows}
+    assert by_name["put_cup_in_cabinet"]["group"] == "B"
+    assert len(by_name["put_cup_in_cabinet"]["variations"]) == 2
+
+
+@pytest.mark.render
+def test_tasks_check_runs_the_expert_and_writes_frames(tmp_path: Path):
+    out = run("tasks", "check", "--task", "close_door", "--episodes", "2", "--json", "--render-out", str(tmp_path))
+    assert out.returncode == 0, out.stderr[-2000:]
+    summary = json.loads(out.stdout)  # stdout is exactly one JSON object
+    assert summary["task"] == "close_door" and summary["episodes"] == 2
+    assert summary["successes"] == 2 and summary["success_rate"] == 1.0 and summary["failures"] == {}
+    assert summary["seconds_per_episode"] > 0
+    pngs = sorted(p.name for p in tmp_path.glob("*.png"))
+    assert len(pngs) == 8 and "close_door_first_front.png" in pngs and "close_door_last_wrist.png" in pngs
+
+
+def test_tasks_check_unknown_task_lists_the_suite():
+    out = run("tasks", "check", "--task", "open_fridges", "--episodes", "1")
+    assert out.returncode == 2
+    assert "unknown task 'open_fridges'" in out.stderr and "open_fridge" in out.stderr
+
+
+def test_tasks_check_unknown_variation():
+    out = run("tasks", "check", "--task", "open_fridge", "--episodes", "1", "--variation", "3")
+    assert out.returncode == 2 and "variations 0..0" in out.stderr
