@@ -161,15 +161,27 @@ class PutCupInCabinet(RigTask):
         rolls = [FRONT_GRASP, FRONT_GRASP * Rotation.from_euler("z", np.pi)]
         best = max(rolls, key=lambda r: reach_margin(self, build.pose_to_world(self.frame, grasp, r)))
         to_world = lambda p: build.pose_to_world(self.frame, p, best)  # noqa: E731
-        yield expert.Plan(to_world(grasp + [-0.10, 0.0, 0.02]))
+        yield expert.Plan(to_world(grasp + [-0.10, 0.0, 0.06]))  # high: planned paths near the table drag
         yield expert.Line(to_world(grasp), speed=expert.CONTACT_SPEED)
         yield expert.Grip(0.0)
         yield expert.Line(to_world(grasp + [0.0, 0.0, 0.03]))
+        if not bool(self.agent.is_grasping(self.cup)[0]):
+            # missed (the cup slid away from the fingers): back off and grasp it where it is now
+            yield expert.Grip(1.0)
+            yield expert.Line(to_world(grasp + [-0.10, 0.0, 0.06]))
+            cup = self._cup_local()
+            grasp = np.array([cup[0] - 0.005, cup[1], self.CUP_GRASP_Z])
+            yield expert.Line(to_world(grasp + [-0.10, 0.0, 0.0]))
+            yield expert.Line(to_world(grasp), speed=expert.CONTACT_SPEED)
+            yield expert.Grip(0.0)
+            yield expert.Line(to_world(grasp + [0.0, 0.0, 0.03]))
         # into the middle of the compartment, just above its floor, then down and release
-        inside = np.array([0.12, sign * (self.WIDTH / 4 + 0.005), self.BOARD + self.CUP_GRASP_Z + 0.015])
+        # (y: the hand, 20 cm wide, keeps 2 cm from the divider and the slid door; z: the
+        # cup's bottom clears the floor's front edge by 3.5 cm even if it sags in the grip)
+        inside = np.array([0.12, sign * (self.WIDTH / 4 - 0.01), self.BOARD + self.CUP_GRASP_Z + 0.035])
         yield expert.Line(to_world([-0.10, inside[1], inside[2]]))
         yield expert.Line(to_world(inside), speed=expert.CONTACT_SPEED)
-        yield expert.Line(to_world(inside - [0.0, 0.0, 0.012]), speed=expert.CONTACT_SPEED)
+        yield expert.Line(to_world(inside - [0.0, 0.0, 0.032]), speed=expert.CONTACT_SPEED)
         yield expert.Grip(1.0)
         yield expert.Line(to_world([-0.12, inside[1], inside[2]]))
 
