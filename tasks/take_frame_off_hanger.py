@@ -44,7 +44,7 @@ class TakeFrameOffHanger(RigTask):
     LOOP_INNER = 0.03  # m, the loop's opening around the rod
     FRAME_MASS = 0.3  # kg
     HANG_OFFSET = 0.03  # m, frame plane in front of the wall when hanging
-    SLIDE = 0.16  # m, the expert's slide (off the rod's 15 cm)
+    SLIDE = 0.20  # m, the expert's slide: off the rod's 15 cm with room to turn the frame
     TARGET_HALF = 0.05  # m, the 10 cm target square
     LYING_Z = 0.05  # m
 
@@ -71,8 +71,11 @@ class TakeFrameOffHanger(RigTask):
                   ((t / 2, lb / 2, loop_i / 2), [0, (loop_i + lb) / 2, loop_z0 + loop_i / 2]),
                   ((t / 2, (loop_i + 2 * lb) / 2, lb / 2), [0, 0, loop_z0 + loop_i + lb / 2])]
         volume = sum(8 * np.prod(hs) for hs, _ in parts)
-        for hs, p in parts:
-            f.add_box_collision(pose=sapien.Pose(p=p), half_size=list(hs), density=self.FRAME_MASS / volume)
+        # the side bars grip well (the fingers hold them); the loop slides on the rod
+        grip, slide = sapien.physx.PhysxMaterial(1.2, 1.2, 0.0), sapien.physx.PhysxMaterial(0.3, 0.3, 0.0)
+        for i, (hs, p) in enumerate(parts):
+            mat = grip if i in (2, 3) else slide
+            f.add_box_collision(pose=sapien.Pose(p=p), half_size=list(hs), density=self.FRAME_MASS / volume, material=mat)
             f.add_box_visual(pose=sapien.Pose(p=p), half_size=list(hs), material=gold)
         f.add_box_visual(half_size=[t / 4, w / 2 - bar, h / 2 - bar], material=canvas)
         f.initial_pose = sapien.Pose(p=[-1.0, 0.0, 0.3])
@@ -117,17 +120,27 @@ class TakeFrameOffHanger(RigTask):
         bar_y = self.FRAME_W / 2 - self.BAR / 2  # the side bar nearer the target
         sign = np.sign(self.target_local[1])
         grasp = np.array([c[0] + 0.003, sign * bar_y, c[2]])
-        to_world = lambda p, r=SIDE_GRASP: build.pose_to_world(self.frame, p, r)  # noqa: E731
+        held = self.target_local + [0.0, sign * bar_y, 0.0]  # the bar over the target: the centre lands on it
+        # The hand rolled either way holds the bar alike; take the roll whose grasp and
+        # whose flipped pose over the target the arm both reaches best.
+        from harness.planner import reach_margin
+
+        def margin(r):
+            flat_r = Rotation.from_euler("y", np.pi / 2) * r
+            return min(reach_margin(self, build.pose_to_world(self.frame, grasp, r)),
+                       reach_margin(self, build.pose_to_world(self.frame, held + [0.0, 0.0, 0.16], flat_r)))
+
+        hand = max([SIDE_GRASP, SIDE_GRASP * Rotation.from_euler("z", np.pi)], key=margin)
+        to_world = lambda p, r=hand: build.pose_to_world(self.frame, p, r)  # noqa: E731
         yield expert.Grip(1.0, steps=3)
         yield expert.Plan(to_world(grasp + [-0.10, 0.0, 0.0]))
         yield expert.Line(to_world(grasp), speed=expert.CONTACT_SPEED)
         yield expert.Grip(0.0)
         yield expert.Line(to_world(grasp + [-self.SLIDE, 0.0, 0.01]), speed=expert.CONTACT_SPEED)
         # turn the frame flat: 90 degrees about the frame's y axis, hand ending pointing down
-        flat = Rotation.from_euler("y", np.pi / 2) * SIDE_GRASP
-        # the held bar over the target so that the frame's centre lands on it
-        held = self.target_local + [0.0, sign * bar_y, 0.0]
-        yield expert.Line(to_world(held + [0.0, 0.0, 0.16], flat))
+        flat = Rotation.from_euler("y", np.pi / 2) * hand
+        # planned, not straight: a straight Cartesian turn this large ran the wrist into its limits
+        yield expert.Plan(to_world(held + [0.0, 0.0, 0.16], flat), ignore=("picture_frame",))
         yield expert.Line(to_world(held + [0.0, 0.0, self.FRAME_T / 2 + 0.012], flat), speed=expert.CONTACT_SPEED)
         yield expert.Grip(1.0)
         yield expert.Line(to_world(held + [0.0, 0.0, 0.12], flat))
