@@ -28,6 +28,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--variation", type=int, default=None, help="only this variation (default: cycle through all)")
     p.add_argument("--render-out", default=None, help="write first/last frame PNGs of the first episode here")
     _add_json(p)
+    p = t.add_parser("table", help="expert check of every built task, as a Markdown table")
+    p.add_argument("--episodes", type=int, default=50)
+    p.add_argument("--seed-start", type=int, default=None)
+    p.add_argument("--tasks", nargs="+", default=None, help="only these tasks (default: every built task)")
+    p.add_argument("--out", required=True, help="Markdown file to write; the raw summaries go beside it as JSON")
+    p.add_argument("--title", default="Scripted expert success per task")
+    _add_json(p)
     return parser
 
 

@@ -96,6 +96,61 @@ def check(task: str, episodes: int, seed_start: int | None, variation: int | Non
     }
 
 
+def machine_line() -> str:
+    import os
+    import platform
+
+    cpu = "unknown CPU"
+    try:
+        for line in open("/proc/cpuinfo"):
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    return f"{platform.system()} {platform.machine()}, {os.cpu_count()} cores, {cpu}"
+
+
+def commit_line() -> str:
+    import subprocess
+
+    try:
+        sha = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, check=True).stdout.strip()
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], capture_output=True, text=True).stdout.strip()
+        return sha + (" (with uncommitted changes)" if dirty else "")
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+
+
+def table(tasks: list[str], episodes: int, seed_start: int | None, out: Path, title: str, command: str) -> dict:
+    import time
+
+    from harness.stats import wilson_interval
+
+    t0 = time.perf_counter()
+    summaries = []
+    for task in tasks:
+        s = check(task, episodes, seed_start, None, None)
+        summaries.append(s)
+        # write as we go: an interrupted table keeps the tasks already checked
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.with_suffix(".json").write_text(json.dumps(summaries, indent=1))
+    wall = time.perf_counter() - t0
+    lines = [f"# {title}", "",
+             f"Command: `{command}`  ", f"Commit: {commit_line()}  ", f"Machine: {machine_line()}  ",
+             f"Episodes per task: {episodes}, seeds from {summaries[0]['seed_start'] if summaries else seed_start} (the test range), "
+             f"variations cycled; wall time {wall / 60:.1f} min.", "",
+             "| task | group | success | k / n | Wilson 95% | failures | s / episode |", "| --- | --- | --- | --- | --- | --- | --- |"]
+    for s in summaries:
+        lo, hi = wilson_interval(s["successes"], s["episodes"])
+        group = registry.task_class(s["task"]).GROUP
+        fails = ", ".join(f"{k} x{v}" for k, v in sorted(s["failures"].items())) or "-"
+        lines.append(f"| {s['task']} | {group} | {s['success_rate']:.0%} | {s['successes']} / {s['episodes']} | "
+                     f"[{lo:.2f}, {hi:.2f}] | {fails} | {s['seconds_per_episode']:.1f} |")
+    out.write_text("\n".join(lines) + "\n")
+    return {"tasks": summaries, "wall_seconds": wall, "out": str(out)}
+
+
 def main(args) -> int:
     if args.tasks_command == "list":
         rows = list_tasks()
@@ -129,5 +184,21 @@ def main(args) -> int:
                 print(f"    failed: {reason} x{n}")
             for f in s["frames"]:
                 print(f"    wrote {f}")
+        return 0
+    if args.tasks_command == "table":
+        tasks = args.tasks or registry.built_tasks()
+        try:
+            for t in tasks:
+                registry.task_class(t)
+            command = "harness " + " ".join(sys.argv[1:]) if sys.argv[0].endswith("harness") else f"harness tasks table --episodes {args.episodes} --out {args.out}"
+            result = table(tasks, args.episodes, args.seed_start, Path(args.out), args.title, command)
+        except (KeyError, ValueError) as e:
+            print(f"error: {e.args[0] if e.args else e}", file=sys.stderr)
+            return 2
+        if args.json:
+            print(json.dumps({"out": result["out"], "wall_seconds": result["wall_seconds"],
+                              "tasks": [{k: v for k, v in s.items() if k != "per_episode"} for s in result["tasks"]]}))
+        else:
+            print(Path(args.out).read_text())
         return 0
     raise AssertionError(args.tasks_command)
