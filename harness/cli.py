@@ -35,6 +35,21 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, help="Markdown file to write; the raw summaries go beside it as JSON")
     p.add_argument("--title", default="Scripted expert success per task")
     _add_json(p)
+    d = sub.add_parser("demos", help="expert demonstrations as MCAP episode files").add_subparsers(dest="demos_command", required=True)
+    p = d.add_parser("record", help="record scripted-expert episodes (successful ones are written)")
+    p.add_argument("--task", required=True)
+    p.add_argument("--episodes", type=int, required=True)
+    p.add_argument("--out", required=True)
+    p.add_argument("--seed-start", type=int, default=None, help="first seed (default: the training range)")
+    p.add_argument("--workers", type=int, default=1)
+    p.add_argument("--all-frames", action="store_true", help="camera images at every control step, not only keyframes")
+    p.add_argument("--resolution", type=int, default=None)
+    _add_json(p)
+    p = d.add_parser("inspect", help="episode key, keyframes, channels, and a contact-sheet PNG")
+    p.add_argument("path")
+    p.add_argument("--sheet", default=None, help="contact sheet path (default: beside the episode, .png)")
+    p.add_argument("--no-sheet", action="store_true")
+    _add_json(p)
     return parser
 
 
@@ -44,6 +59,10 @@ def main(argv: list[str] | None = None) -> int:
         from harness import doctor
 
         return doctor.main(args)
+    if args.command == "demos":
+        from harness import demo_cli
+
+        return demo_cli.main(args)
     if args.command == "tasks":
         from harness import task_cli
 

@@ -5,8 +5,9 @@ stopped (every joint velocity <= 0.1 rad/s, the gripper state unchanged over i-2
 i is the last frame. Frame 0 starts the first segment and is never a keyframe itself.
 
 "One stop gives one keyframe": a stop fires once per still stretch (the first frame of
-the stretch where the gripper is steady), and not again within STOP_BUFFER frames even if
-joint jitter breaks the stretch. (A buffer alone, as in RLBench's keypoint discovery,
+the stretch where the gripper is steady), not again within STOP_BUFFER frames even if
+joint jitter breaks the stretch, and only after the arm has moved since frame 0 or the
+previous keyframe (a gripper toggle during a hold already marks that hold). (A buffer alone, as in RLBench's keypoint discovery,
 re-fires every 5 frames during a long hold; our experts hold for several frames after
 every segment, so we make the rule explicit.)
 """
@@ -50,7 +51,7 @@ def extract_keyframes(joint_velocities: np.ndarray, gripper: np.ndarray) -> list
         raise ValueError("joint_velocities: contains NaN or inf")
     keyframes: list[Keyframe] = []
     buffer = 0
-    fired_in_stretch = False
+    fired_in_stretch = True  # the start is not a stop: the arm must move first
     for i in range(n):
         slow = bool(np.all(np.abs(qvel[i]) <= STOP_VELOCITY))
         if not slow:
@@ -66,6 +67,7 @@ def extract_keyframes(joint_velocities: np.ndarray, gripper: np.ndarray) -> list
             keyframes.append(Keyframe(i, "last"))
         elif is_open[i] != is_open[i - 1]:
             keyframes.append(Keyframe(i, "gripper"))
+            fired_in_stretch = fired_in_stretch or slow
         elif stopped:
             keyframes.append(Keyframe(i, "stop"))
     # a keyframe right before the last one would make a one-frame segment: drop it

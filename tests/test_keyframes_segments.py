@@ -31,15 +31,18 @@ def test_gripper_toggle_is_a_keyframe_even_while_moving():
 
 
 def test_stop_while_gripper_changes_is_not_a_second_keyframe():
-    # the arm holds still while the gripper closes: the toggle fires, the stop test waits
-    # for the gripper to be steady over i-2..i+1
+    # the arm holds still while the gripper closes: the toggle marks the hold, no stop follows
     qvel = np.concatenate([moving(10), still(12), moving(10)])
     g = np.ones(32)
     g[10:] = 0.0
     kf = extract_keyframes(qvel, g)
-    reasons = [(k.index, k.reason) for k in kf]
-    assert reasons[0] == (10, "gripper")
-    assert sum(r == "stop" for _, r in reasons) == 1  # one stop keyframe for the still stretch
+    assert [(k.index, k.reason) for k in kf] == [(10, "gripper"), (31, "last")]
+
+
+def test_holding_still_at_the_start_is_not_a_keyframe():
+    qvel = np.concatenate([still(6), moving(10), still(6), moving(5)])
+    kf = extract_keyframes(qvel, np.ones(27))
+    assert [(k.index, k.reason) for k in kf] == [(16, "stop"), (26, "last")]
 
 
 def test_stop_at_the_very_end_is_the_last_keyframe_only():
