@@ -27,7 +27,7 @@ def read_episode(path: str | Path) -> dict:
         raise EpisodeError(f"{path}: cannot open ({e.strerror})") from e
     with f:
         try:
-            reader = make_reader(f)
+            reader = make_reader(f, validate_crcs=True)
             messages = [(ch.topic, msg.log_time, msg.data) for _, ch, msg in reader.iter_messages(log_time_order=True)]
         except Exception as e:  # noqa: BLE001 - the mcap library raises many kinds
             raise EpisodeError(f"{path}: not a complete MCAP episode file ({type(e).__name__}: {e}); re-record it") from e

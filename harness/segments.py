@@ -1,6 +1,6 @@
 """Trajectory segments between keyframes, resampled to a fixed length (MODEL.md, "Local
 trajectory diffuser"): S poses uniform in time from keyframe k_i (index 0) to k_{i+1}
-(index S-1); cubic in time for xyz, slerp for the rotation (kept on one hemisphere and
+(index S-1); natural cubic spline in time for xyz, slerp for the rotation (kept on one hemisphere and
 normalised), linear for the gripper. A row is [x, y, z, qw, qx, qy, qz, gripper]."""
 
 from __future__ import annotations
@@ -29,6 +29,10 @@ def continuous_quaternions(q_wxyz: np.ndarray) -> np.ndarray:
     return out
 
 
+def _linear(t, ts, values):
+    return np.stack([np.interp(ts, t, values[:, k]) for k in range(values.shape[1])], axis=1)
+
+
 def resample_segment(poses: np.ndarray, gripper: np.ndarray, length: int = SEGMENT_LENGTH) -> np.ndarray:
     """poses (T, 7) [xyz, wxyz] and gripper (T,) at consecutive control steps, T >= 2
     -> (length, 8) uniform in time, endpoints exactly the first and last frame."""
@@ -42,7 +46,8 @@ def resample_segment(poses: np.ndarray, gripper: np.ndarray, length: int = SEGME
         raise ValueError(f"length must be at least 2, got {length}")
     t = np.arange(len(poses), dtype=np.float64)
     ts = np.linspace(0.0, t[-1], length)
-    xyz = CubicSpline(t, poses[:, :3], axis=0)(ts)
+    # natural boundary conditions: the Rust reader (policy/src/dataset.rs) solves the same spline
+    xyz = CubicSpline(t, poses[:, :3], axis=0, bc_type="natural")(ts) if len(t) > 2 else _linear(t, ts, poses[:, :3])
     q = continuous_quaternions(poses[:, 3:])
     rot = Slerp(t, Rotation.from_quat(q[:, [1, 2, 3, 0]]))(ts)
     q_out = continuous_quaternions(rot.as_quat()[:, [3, 0, 1, 2]])

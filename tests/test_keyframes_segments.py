@@ -97,14 +97,16 @@ def test_segment_invariants():
     assert seg[0, 7] == g[0] and seg[-1, 7] == g[-1] and np.all(np.diff(seg[:, 7]) <= 1e-12)
 
 
-def test_segment_is_uniform_in_time_and_cubic_reproduces_a_cubic():
+def test_segment_is_uniform_in_time_and_the_spline_passes_through_the_frames():
     t = np.arange(11, dtype=float)
-    xyz = np.stack([t**3 / 100, 2 * t, np.zeros_like(t)], axis=1)
+    xyz = np.stack([t**3 / 100, 2 * t, np.sin(t)], axis=1)
     q = np.tile([1.0, 0, 0, 0], (11, 1))
-    seg = resample_segment(np.concatenate([xyz, q], 1), np.ones(11), 21)
+    seg = resample_segment(np.concatenate([xyz, q], 1), np.ones(11), 21)  # every other row is a frame
     ts = np.linspace(0, 10, 21)
     np.testing.assert_allclose(seg[:, 1], 2 * ts, atol=1e-9)  # linear motion: equal steps
-    np.testing.assert_allclose(seg[:, 0], ts**3 / 100, atol=2e-3)
+    np.testing.assert_allclose(seg[::2, :3], xyz, atol=1e-12)
+    two = resample_segment(np.concatenate([xyz[:2], q[:2]], 1), np.ones(2), 5)  # two frames: a line
+    np.testing.assert_allclose(two[:, 1], np.linspace(0, 2, 5), atol=1e-12)
 
 
 def test_segments_between_keyframes_chain():

@@ -191,6 +191,40 @@ fn forward_check<'py>(py: Python<'py>, seed: i64) -> PyResult<Bound<'py, PyDict>
     Ok(d)
 }
 
+/// Training samples of every episode file in a folder, read by the Rust dataset reader.
+/// Each sample is a dict of numpy arrays (see policy/src/dataset.rs `Sample`).
+#[pyfunction]
+#[pyo3(signature = (folder, segment_length = crate::dataset::SEGMENT_LENGTH))]
+fn read_dataset<'py>(py: Python<'py>, folder: std::path::PathBuf, segment_length: usize) -> PyResult<Vec<Bound<'py, PyDict>>> {
+    if segment_length < 2 {
+        return Err(PyValueError::new_err(format!("segment_length: must be at least 2, got {segment_length}")));
+    }
+    let samples = crate::dataset::folder_samples(&folder, segment_length).map_err(|e| PyValueError::new_err(e.to_string()))?;
+    let mut out = Vec::with_capacity(samples.len());
+    for s in samples {
+        let ncam = s.intrinsics.len() / 9;
+        let (h, w) = (s.height, s.width);
+        let d = PyDict::new(py);
+        d.set_item("episode", &s.episode)?;
+        d.set_item("start", s.start)?;
+        d.set_item("end", s.end)?;
+        let arr = |v: Vec<f64>, shape: &[usize]| ArrayD::from_shape_vec(IxDyn(shape), v).expect("shape").into_pyarray(py);
+        d.set_item("images", ArrayD::from_shape_vec(IxDyn(&[ncam, h, w, 3]), s.images).expect("shape").into_pyarray(py))?;
+        d.set_item("depth", ArrayD::from_shape_vec(IxDyn(&[ncam, h, w]), s.depth).expect("shape").into_pyarray(py))?;
+        d.set_item("intrinsics", arr(s.intrinsics, &[ncam, 3, 3]))?;
+        d.set_item("camera_to_world", arr(s.camera_to_world, &[ncam, 4, 4]))?;
+        d.set_item("proprio", arr(s.proprio.to_vec(), &[8]))?;
+        d.set_item("keypose", arr(s.keypose.to_vec(), &[8]))?;
+        let rows = s.segment.len();
+        d.set_item("segment", arr(s.segment.into_iter().flatten().collect(), &[rows, 8]))?;
+        let (l, f) = s.instruction_shape;
+        d.set_item("instruction_tokens", ArrayD::from_shape_vec(IxDyn(&[l, f]), s.instruction_tokens).expect("shape").into_pyarray(py))?;
+        d.set_item("instruction_mask", ArrayD::from_shape_vec(IxDyn(&[l]), s.instruction_mask).expect("shape").into_pyarray(py))?;
+        out.push(d);
+    }
+    Ok(out)
+}
+
 #[pymodule]
 fn chained_policy(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add("__version__", env!("CARGO_PKG_VERSION"))?;
@@ -201,5 +235,6 @@ fn chained_policy(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(pose_from_matrix, m)?)?;
     m.add_function(wrap_pyfunction!(unproject_depth, m)?)?;
     m.add_function(wrap_pyfunction!(forward_check, m)?)?;
+    m.add_function(wrap_pyfunction!(read_dataset, m)?)?;
     Ok(())
 }

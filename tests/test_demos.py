@@ -1,0 +1,121 @@
+"""Demonstrations end to end: record, inspect, read back in Rust and in Python (same
+samples), truncated files, and resuming after kill -9."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import chained_policy as cp
+from harness.dataset import EpisodeError, folder_samples, read_episode
+
+HARNESS = [sys.executable, "-m", "harness.cli"]
+TASK = "close_door"  # the quickest expert
+
+
+def run(*args, timeout=900):
+    return subprocess.run(HARNESS + list(args), capture_output=True, text=True, timeout=timeout)
+
+
+@pytest.fixture(scope="module")
+def demo_dir(tmp_path_factory):
+    out = tmp_path_factory.mktemp("demos")
+    r = run("demos", "record", "--task", TASK, "--episodes", "2", "--out", str(out), "--json")
+    assert r.returncode == 0, r.stderr[-3000:]
+    summary = json.loads(r.stdout)
+    assert summary["recorded"] == 2 and summary["failed"] == 0
+    return out
+
+
+@pytest.mark.render
+def test_recorded_episode_has_keyframes_where_expected(demo_dir, tmp_path):
+    files = sorted(demo_dir.glob("*.mcap"))
+    assert [f.name for f in files] == [f"{TASK}_v0_s0.mcap", f"{TASK}_v0_s1.mcap"]
+    sheet = tmp_path / "sheet.png"
+    r = run("demos", "inspect", str(files[0]), "--json", "--sheet", str(sheet))
+    assert r.returncode == 0, r.stderr
+    info = json.loads(r.stdout)
+    reasons = [k["reason"] for k in info["keyframes"]]
+    # close_door: stop at the pre-grasp, grasp (gripper), stop after the arc, release (gripper), last
+    assert reasons.count("gripper") == 2 and reasons[-1] == "last" and "stop" in reasons
+    assert info["channels"]["/robot_state"] == info["control_steps"]
+    n_frames = len(info["keyframes"]) + 1  # frame 0 + keyframes (no --all-frames)
+    assert info["channels"]["/camera/wrist/image"] == n_frames
+    assert sheet.exists() and sheet.stat().st_size > 10_000
+
+
+@pytest.mark.render
+def test_rust_and_python_read_the_same_samples(demo_dir):
+    rust, python = cp.read_dataset(str(demo_dir)), folder_samples(demo_dir)
+    assert len(rust) == len(python) > 4
+    for a, b in zip(rust, python):
+        assert (a["episode"], a["start"], a["end"]) == (b["episode"], b["start"], b["end"])
+        for k in ("images", "depth", "intrinsics", "camera_to_world", "proprio", "keypose", "segment",
+                  "instruction_tokens", "instruction_mask"):
+            assert np.asarray(a[k]).shape == np.asarray(b[k]).shape, k
+            np.testing.assert_allclose(np.asarray(a[k], dtype=float), np.asarray(b[k], dtype=float), atol=1e-9, err_msg=k)
+        seg = a["segment"]
+        assert seg.shape == (50, 8)
+        np.testing.assert_allclose(seg[0, :3], a["proprio"][:3])
+        np.testing.assert_allclose(seg[-1, :3], a["keypose"][:3])
+        assert a["images"].dtype == np.uint8 and a["depth"].dtype == np.float32
+
+
+@pytest.mark.render
+def test_truncated_file_is_a_clear_error_naming_the_file(demo_dir, tmp_path):
+    src = sorted(demo_dir.glob("*.mcap"))[0]
+    bad_dir = tmp_path / "bad"
+    bad_dir.mkdir()
+    bad = bad_dir / src.name
+    bad.write_bytes(src.read_bytes()[:-1])  # one byte short
+    with pytest.raises(ValueError, match=rf"{bad.name}.*(truncated|Bad magic|footer)"):
+        cp.read_dataset(str(bad_dir))
+    with pytest.raises(EpisodeError, match=bad.name):
+        read_episode(bad)
+    r = run("demos", "inspect", str(bad))
+    assert r.returncode == 2 and bad.name in r.stderr and "re-record" in r.stderr
+    # a corrupted byte inside the data: an error with the file and offset, never a crash
+    from mcap.reader import make_reader
+
+    with open(src, "rb") as f:
+        chunk = make_reader(f).get_summary().chunk_indexes[0]
+    data = bytearray(src.read_bytes())
+    data[chunk.chunk_start_offset + chunk.chunk_length // 2] ^= 0xFF  # inside the first chunk
+    bad.write_bytes(bytes(data))
+    with pytest.raises(ValueError, match=rf"{bad.name}: malformed record at byte offset {chunk.chunk_start_offset}"):
+        cp.read_dataset(str(bad_dir))
+    with pytest.raises(EpisodeError, match=bad.name):
+        read_episode(bad)
+
+
+@pytest.mark.render
+def test_record_resumes_after_kill_without_losing_or_duplicating(tmp_path):
+    out = tmp_path / "demos"
+    cmd = HARNESS + ["demos", "record", "--task", TASK, "--episodes", "3", "--out", str(out), "--json"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    deadline = time.time() + 600
+    while time.time() < deadline and not list(out.glob("*.mcap")):
+        time.sleep(0.2)
+    os.killpg(proc.pid, signal.SIGKILL)  # kill -9 mid-run, whatever it was writing
+    proc.wait()
+    before = {p.name for p in out.glob("*.mcap")}
+    assert before, "the recorder wrote nothing before it was killed"
+    r = run("demos", "record", "--task", TASK, "--episodes", "3", "--out", str(out), "--json")
+    assert r.returncode == 0, r.stderr[-2000:]
+    summary = json.loads(r.stdout)
+    assert summary["skipped"] >= len(before) and summary["skipped"] + summary["recorded"] == 3
+    names = sorted(p.name for p in out.iterdir())
+    assert names == [f"{TASK}_v0_s{i}.mcap" for i in range(3)]  # no partial files, no duplicates
+    for p in out.glob("*.mcap"):
+        read_episode(p)
+
+
+def test_reader_rejects_empty_folder(tmp_path):
+    with pytest.raises(ValueError, match="no .mcap episode files"):
+        cp.read_dataset(str(tmp_path))
