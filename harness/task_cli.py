@@ -128,6 +128,7 @@ def table(tasks: list[str], episodes: int, seed_start: int | None, out: Path, ti
     from harness.stats import wilson_interval
 
     t0 = time.perf_counter()
+    commit = commit_line()  # the code that runs, not whatever is checked out when it ends
     summaries = []
     for task in tasks:
         s = check(task, episodes, seed_start, None, None)
@@ -137,7 +138,7 @@ def table(tasks: list[str], episodes: int, seed_start: int | None, out: Path, ti
         out.with_suffix(".json").write_text(json.dumps(summaries, indent=1))
     wall = time.perf_counter() - t0
     lines = [f"# {title}", "",
-             f"Command: `{command}`  ", f"Commit: {commit_line()}  ", f"Machine: {machine_line()}  ",
+             f"Command: `{command}`  ", f"Commit: {commit}  ", f"Machine: {machine_line()}  ",
              f"Episodes per task: {episodes}, seeds from {summaries[0]['seed_start'] if summaries else seed_start} (the test range), "
              f"variations cycled; wall time {wall / 60:.1f} min.", "",
              "| task | group | success | k / n | Wilson 95% | failures | s / episode |", "| --- | --- | --- | --- | --- | --- | --- |"]
