@@ -28,6 +28,8 @@ LINEAR_SPEED = 0.20  # m/s, Cartesian moves
 CONTACT_SPEED = 0.08  # m/s, moves in contact (pushes, pulls, wipes)
 ANGULAR_SPEED = 1.2  # rad/s
 SETTLE_STEPS = 5  # control steps held after every segment (the arm stops: a keyframe)
+REACH_TOLERANCE = 0.005  # m: after a move, hold (up to MAX_CATCH_UP steps) until the TCP is this close
+MAX_CATCH_UP = 20
 GRIP_STEPS = 10  # control steps to open or close the gripper
 
 
@@ -222,6 +224,11 @@ class ExpertRunner:
         for p in poses:
             self.step_to(p, gripper)
         self.commanded = poses[-1] if poses else self.commanded
+        # the controller lags its target by a few mm; let it arrive before the next segment
+        for _ in range(MAX_CATCH_UP):
+            if np.linalg.norm(control.tcp_pose(self.env)[:3] - self.commanded[:3]) <= REACH_TOLERANCE:
+                break
+            self.step_to(self.commanded)
         self.hold(SETTLE_STEPS)
 
     def run(self) -> ExpertResult:

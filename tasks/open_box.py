@@ -33,12 +33,12 @@ GRASP_ROT = Rotation.from_euler("y", 40, degrees=True) * Rotation.from_matrix(
 )
 
 
-@register_env(env_id("open_box"), max_episode_steps=500)
+@register_env(env_id("open_box"), max_episode_steps=700)
 class OpenBox(RigTask):
     NAME = "open_box"
     GROUP = "B"
     VARIATIONS = (("open box", "open the box lid", "open the box", "grasp the lid and open the box"),)
-    CONTROL_STEP_BUDGET = 500
+    CONTROL_STEP_BUDGET = 700  # room for a second try at the lid
     MACRO_STEP_BUDGET = 8
 
     DEPTH, WIDTH, HEIGHT = 0.25, 0.35, 0.15  # m, box body
@@ -115,16 +115,18 @@ class OpenBox(RigTask):
         # the middle of the handle bar, in the box frame
         lip = np.array([-self.LIP - self.HANDLE_STANDOFF, 0.0, self.HEIGHT + self.LID_THICKNESS / 2])
         to_world = lambda p: build.pose_to_world(self.frame, p, GRASP_ROT)  # noqa: E731
-        yield expert.Grip(1.0, steps=3)
-        yield expert.Plan(to_world(lip + [-0.10, 0.0, 0.0]))
-        yield expert.Line(to_world(lip), speed=expert.CONTACT_SPEED)
-        yield expert.Grip(self.CAGE_OPENNESS)
         pivot = build.pose_to_world(self.frame, [self.DEPTH, 0.0, self.HEIGHT])[:3]
         axis = build.pose_to_world(self.frame, [0.0, 0.0, 0.0], Rotation.identity())
         axis = expert.rot(axis).apply([0.0, 1.0, 0.0])
-        yield expert.Arc(pivot=pivot, axis=axis, angle=self.OPEN_ANGLE, hand_turn=self.HAND_TURN)
-        yield expert.Grip(1.0)
-        yield expert.Line(expert.retreat(self.tcp_pose(), 0.08))
-
+        for attempt in range(2):  # the bar sometimes escapes the cage: then the lid falls back, try once more
+            yield expert.Grip(1.0, steps=3)
+            yield expert.Plan(to_world(lip + [-0.10, 0.0, 0.0]))
+            yield expert.Line(to_world(lip), speed=expert.CONTACT_SPEED)
+            yield expert.Grip(self.CAGE_OPENNESS)
+            yield expert.Arc(pivot=pivot, axis=axis, angle=self.OPEN_ANGLE, hand_turn=self.HAND_TURN)
+            yield expert.Grip(1.0)
+            yield expert.Line(expert.retreat(self.tcp_pose(), 0.08))
+            if self.is_success():
+                break
 
 TASK = OpenBox

@@ -48,7 +48,6 @@ class OpenFridge(RigTask):
     SUCCESS_ANGLE = np.deg2rad(70.0)
     OPEN_ANGLE = np.deg2rad(82.0)  # the expert's arc
     HINGE_DAMPING = 0.3
-    PLANNER_IGNORE = ()
 
     # -- scene -------------------------------------------------------------------------
     def _load_scene(self, options: dict):

@@ -45,7 +45,6 @@ class PutCupInCabinet(RigTask):
     )
     CONTROL_STEP_BUDGET = 900
     MACRO_STEP_BUDGET = 12
-    PLANNER_IGNORE = ("cup",)
 
     WIDTH, DEPTH, HEIGHT = 0.60, 0.24, 0.30  # m, cabinet outside
     BOARD = 0.01  # m, panel thickness
@@ -162,6 +161,7 @@ class PutCupInCabinet(RigTask):
         best = max(rolls, key=lambda r: reach_margin(self, build.pose_to_world(self.frame, grasp, r)))
         to_world = lambda p: build.pose_to_world(self.frame, p, best)  # noqa: E731
         yield expert.Plan(to_world(grasp + [-0.10, 0.0, 0.06]))  # high: planned paths near the table drag
+        yield expert.Line(to_world(grasp + [-0.10, 0.0, 0.0]))  # down in front of the cup, then in level
         yield expert.Line(to_world(grasp), speed=expert.CONTACT_SPEED)
         yield expert.Grip(0.0)
         yield expert.Line(to_world(grasp + [0.0, 0.0, 0.03]))

@@ -36,7 +36,6 @@ class TakeFrameOffHanger(RigTask):
                    "take the picture frame off the wall and put it down"),)
     CONTROL_STEP_BUDGET = 700
     MACRO_STEP_BUDGET = 8
-    PLANNER_IGNORE = ("picture_frame",)
 
     ROD_Z = 0.42  # m
     ROD_RADIUS, ROD_LENGTH = 0.005, 0.15  # m

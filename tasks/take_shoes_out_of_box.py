@@ -114,15 +114,18 @@ class TakeShoesOutOfBox(RigTask):
         # 1. the lid, by its front handle, in an arc about the rear hinge
         bar = np.array([-self.LIP - self.HANDLE_STANDOFF, 0.0, self.HEIGHT + self.LID_THICKNESS / 2])
         to_world = lambda p, r=LID_GRASP: build.pose_to_world(self.frame, p, r)  # noqa: E731
-        yield expert.Grip(1.0, steps=3)
-        yield expert.Plan(to_world(bar + [-0.10, 0.0, 0.0]))
-        yield expert.Line(to_world(bar), speed=expert.CONTACT_SPEED)
-        yield expert.Grip(self.CAGE_OPENNESS)
         pivot = build.pose_to_world(self.frame, [self.DEPTH, 0.0, self.HEIGHT])[:3]
         axis = expert.rot(build.pose_to_world(self.frame, [0.0, 0.0, 0.0])).apply([0.0, 1.0, 0.0])
-        yield expert.Arc(pivot=pivot, axis=axis, angle=self.OPEN_ANGLE, hand_turn=self.HAND_TURN)
-        yield expert.Grip(1.0)
-        yield expert.Line(expert.retreat(self.tcp_pose(), 0.06))
+        for attempt in range(2):  # the bar sometimes escapes the cage: then the lid falls back, try once more
+            yield expert.Grip(1.0, steps=3)
+            yield expert.Plan(to_world(bar + [-0.10, 0.0, 0.0]))
+            yield expert.Line(to_world(bar), speed=expert.CONTACT_SPEED)
+            yield expert.Grip(self.CAGE_OPENNESS)
+            yield expert.Arc(pivot=pivot, axis=axis, angle=self.OPEN_ANGLE, hand_turn=self.HAND_TURN)
+            yield expert.Grip(1.0)
+            yield expert.Line(expert.retreat(self.tcp_pose(), 0.06))
+            if float(self.hinge.qpos[0]) > np.deg2rad(90.0):
+                break
         # 2. each shoe, top-down across its width, out onto the table on the robot's side
         for i, shoe in enumerate(self.shoes):
             c = self._local(shoe)
@@ -131,7 +134,7 @@ class TakeShoesOutOfBox(RigTask):
             hand = Rotation.from_euler("z", yaw - frame_yaw) * TOP_DOWN
             grasp = np.array([c[0], c[1], c[2] + self.SHOE_HALF[2] - 0.02])
             put = np.array([0.10, -self.side * (self.WIDTH / 2 + 0.08 + 0.09 * i), self.SHOE_HALF[2] - 0.02 + 0.01])
-            yield expert.Plan(to_world(grasp + [0.0, 0.0, 0.12], hand), ignore=(f"shoe_{i}",))
+            yield expert.Plan(to_world(grasp + [0.0, 0.0, 0.12], hand))
             yield expert.Line(to_world(grasp, hand), speed=expert.CONTACT_SPEED)
             yield expert.Grip(0.0)
             yield expert.Line(to_world(grasp + [0.0, 0.0, 0.14], hand))

@@ -35,7 +35,6 @@ class UnplugCharger(RigTask):
     VARIATIONS = (("unplug charger", "remove the charger from the mains", "pull the charger out of the wall"),)
     CONTROL_STEP_BUDGET = 400
     MACRO_STEP_BUDGET = 6
-    PLANNER_IGNORE = ("charger",)
 
     SOCKET_HALF = (0.0225, 0.04, 0.04)  # m, the socket block (x depth)
     HOLE_HALF = 0.005  # m, 1 cm square holes

@@ -28,7 +28,6 @@ class WipeDesk(RigTask):
     VARIATIONS = (("wipe dirt off the desk", "use the sponge to clean up the desk", "remove the dirt from the desk"),)
     CONTROL_STEP_BUDGET = 1400
     MACRO_STEP_BUDGET = 20
-    PLANNER_IGNORE = ("sponge",)  # held in the hand during the free moves
 
     SPONGE_HALF = (0.029, 0.0625, 0.0165)  # m (x, y, z): the 5.8 cm side is pinched
     SPONGE_MASS = 0.093  # kg
@@ -118,7 +117,7 @@ class WipeDesk(RigTask):
         lanes = c[1] + np.linspace(-self.AREA_HALF + 0.025, self.AREA_HALF - 0.025, 6)
         x0 = c[0] - self.AREA_HALF - self.FOOTPRINT_HALF[0] - 0.01
         x1 = c[0] + self.AREA_HALF + self.FOOTPRINT_HALF[0] + 0.01
-        yield expert.Plan(expert.with_rotation([x0, lanes[0], tcp_z + 0.05], wipe_rot))
+        yield expert.Plan(expert.with_rotation([x0, lanes[0], tcp_z + 0.05], wipe_rot), ignore=("sponge",))  # held
         yield expert.Line(expert.with_rotation([x0, lanes[0], tcp_z], wipe_rot), speed=expert.CONTACT_SPEED)
         path = []
         for i, y in enumerate(lanes):
