@@ -119,3 +119,12 @@ def test_record_resumes_after_kill_without_losing_or_duplicating(tmp_path):
 def test_reader_rejects_empty_folder(tmp_path):
     with pytest.raises(ValueError, match="no .mcap episode files"):
         cp.read_dataset(str(tmp_path))
+
+
+@pytest.mark.render
+def test_all_frames_records_every_control_step(tmp_path):
+    r = run("demos", "record", "--task", TASK, "--episodes", "1", "--out", str(tmp_path), "--all-frames", "--resolution", "32", "--json")
+    assert r.returncode == 0, r.stderr[-2000:]
+    ep = read_episode(next(tmp_path.glob("*.mcap")))
+    assert len(ep["frames"]) == len(ep["robot_state"])  # one camera frame per control step
+    assert ep["key"]["resolution"] == 32
