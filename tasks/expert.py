@@ -47,6 +47,7 @@ class Plan:
     pose: np.ndarray
     gripper: float | None = None  # None: keep the current openness
     ignore: tuple[str, ...] = ()  # entities the plan may touch (e.g. the one held)
+    speed_scale: float = 1.0  # fraction of the planner's joint speed limits (slower when carrying)
 
 
 @dataclasses.dataclass
@@ -196,18 +197,24 @@ class ExpertRunner:
             self._planner = panda_planner()
         return self._planner
 
-    def planned_poses(self, goal: np.ndarray, ignore=()) -> list[np.ndarray]:
+    def planned_poses(self, goal: np.ndarray, ignore=(), speed_scale: float = 1.0) -> list[np.ndarray]:
         from harness.planner import plan_to_pose
 
         qpos = control._np(self.task.agent.robot.get_qpos())[0]
-        return plan_to_pose(self.planner(), self.task, qpos, goal, self.dt, ignore=ignore)
+        planner = self.planner()
+        vel, acc = np.array(planner.joint_vel_limits), np.array(planner.joint_acc_limits)
+        planner.joint_vel_limits, planner.joint_acc_limits = vel * speed_scale, acc * speed_scale
+        try:
+            return plan_to_pose(planner, self.task, qpos, goal, self.dt, ignore=ignore)
+        finally:
+            planner.joint_vel_limits, planner.joint_acc_limits = vel, acc
 
     def run_segment(self, seg):
         if isinstance(seg, Grip):
             self.hold(seg.steps, gripper=seg.openness)
             return
         if isinstance(seg, Plan):
-            poses = self.planned_poses(seg.pose, seg.ignore)
+            poses = self.planned_poses(seg.pose, seg.ignore, seg.speed_scale)
         elif isinstance(seg, Line):
             poses = interpolate(self.commanded, seg.pose, self.dt, seg.speed)
         elif isinstance(seg, Arc):

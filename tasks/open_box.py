@@ -123,7 +123,8 @@ class OpenBox(RigTask):
             yield expert.Plan(to_world(lip + [-0.10, 0.0, 0.0]))
             yield expert.Line(to_world(lip), speed=expert.CONTACT_SPEED)
             yield expert.Grip(self.CAGE_OPENNESS)
-            yield expert.Arc(pivot=pivot, axis=axis, angle=self.OPEN_ANGLE, hand_turn=self.HAND_TURN)
+            # the second try keeps the hand's orientation: the bar then turns more between the fingers
+            yield expert.Arc(pivot=pivot, axis=axis, angle=self.OPEN_ANGLE, hand_turn=self.HAND_TURN if attempt == 0 else 0.0)
             yield expert.Grip(1.0)
             yield expert.Line(expert.retreat(self.tcp_pose(), 0.08))
             if self.is_success():

@@ -41,7 +41,7 @@ class TakeFrameOffHanger(RigTask):
     ROD_RADIUS, ROD_LENGTH = 0.005, 0.15  # m
     FRAME_W, FRAME_H, FRAME_T, BAR = 0.20, 0.23, 0.015, 0.02  # m: width, height, thickness, bar width
     LOOP_INNER = 0.03  # m, the loop's opening around the rod
-    FRAME_MASS = 0.3  # kg
+    FRAME_MASS = 0.15  # kg (a light frame: RLBench's is a thin mesh)
     HANG_OFFSET = 0.03  # m, frame plane in front of the wall when hanging
     SLIDE = 0.20  # m, the expert's slide: off the rod's 15 cm with room to turn the frame
     TARGET_HALF = 0.05  # m, the 10 cm target square
@@ -71,7 +71,7 @@ class TakeFrameOffHanger(RigTask):
                   ((t / 2, (loop_i + 2 * lb) / 2, lb / 2), [0, 0, loop_z0 + loop_i + lb / 2])]
         volume = sum(8 * np.prod(hs) for hs, _ in parts)
         # the side bars grip well (the fingers hold them); the loop slides on the rod
-        grip, slide = sapien.physx.PhysxMaterial(1.2, 1.2, 0.0), sapien.physx.PhysxMaterial(0.3, 0.3, 0.0)
+        grip, slide = sapien.physx.PhysxMaterial(1.5, 1.5, 0.0), sapien.physx.PhysxMaterial(0.3, 0.3, 0.0)
         for i, (hs, p) in enumerate(parts):
             mat = grip if i in (2, 3) else slide
             f.add_box_collision(pose=sapien.Pose(p=p), half_size=list(hs), density=self.FRAME_MASS / volume, material=mat)
@@ -135,11 +135,18 @@ class TakeFrameOffHanger(RigTask):
         yield expert.Plan(to_world(grasp + [-0.10, 0.0, 0.0]))
         yield expert.Line(to_world(grasp), speed=expert.CONTACT_SPEED)
         yield expert.Grip(0.0)
+        if not bool(self.agent.is_grasping(self.frame_actor)[0]):  # missed the bar: back off, try once more
+            yield expert.Grip(1.0)
+            yield expert.Line(to_world(grasp + [-0.10, 0.0, 0.0]))
+            c = self._frame_local()
+            grasp = np.array([c[0] + 0.003, sign * bar_y, c[2]])
+            yield expert.Line(to_world(grasp), speed=expert.CONTACT_SPEED)
+            yield expert.Grip(0.0)
         yield expert.Line(to_world(grasp + [-self.SLIDE, 0.0, 0.01]), speed=expert.CONTACT_SPEED)
         # turn the frame flat: 90 degrees about the frame's y axis, hand ending pointing down
         flat = Rotation.from_euler("y", np.pi / 2) * hand
         # planned, not straight: a straight Cartesian turn this large ran the wrist into its limits
-        yield expert.Plan(to_world(held + [0.0, 0.0, 0.16], flat), ignore=("picture_frame",))
+        yield expert.Plan(to_world(held + [0.0, 0.0, 0.16], flat), ignore=("picture_frame",), speed_scale=0.4)
         yield expert.Line(to_world(held + [0.0, 0.0, self.FRAME_T / 2 + 0.012], flat), speed=expert.CONTACT_SPEED)
         yield expert.Grip(1.0)
         yield expert.Line(to_world(held + [0.0, 0.0, 0.12], flat))

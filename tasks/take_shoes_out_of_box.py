@@ -26,12 +26,12 @@ LID_GRASP = Rotation.from_euler("y", 40, degrees=True) * Rotation.from_matrix([[
 TOP_DOWN = Rotation.from_euler("x", 180, degrees=True)  # fingers closing along world y
 
 
-@register_env(env_id("take_shoes_out_of_box"), max_episode_steps=1200)
+@register_env(env_id("take_shoes_out_of_box"), max_episode_steps=1500)
 class TakeShoesOutOfBox(RigTask):
     NAME = "take_shoes_out_of_box"
     GROUP = "B"
     VARIATIONS = (("take shoes out of box", "open the shoe box and take the shoes out", "put the shoes found inside the box on the table"),)
-    CONTROL_STEP_BUDGET = 1200
+    CONTROL_STEP_BUDGET = 1500  # room for a second try at the lid
     MACRO_STEP_BUDGET = 16
 
     DEPTH, WIDTH, HEIGHT, WALL = 0.24, 0.36, 0.10, 0.008  # m
@@ -121,7 +121,8 @@ class TakeShoesOutOfBox(RigTask):
             yield expert.Plan(to_world(bar + [-0.10, 0.0, 0.0]))
             yield expert.Line(to_world(bar), speed=expert.CONTACT_SPEED)
             yield expert.Grip(self.CAGE_OPENNESS)
-            yield expert.Arc(pivot=pivot, axis=axis, angle=self.OPEN_ANGLE, hand_turn=self.HAND_TURN)
+            # the second try keeps the hand's orientation: the bar then turns more between the fingers
+            yield expert.Arc(pivot=pivot, axis=axis, angle=self.OPEN_ANGLE, hand_turn=self.HAND_TURN if attempt == 0 else 0.0)
             yield expert.Grip(1.0)
             yield expert.Line(expert.retreat(self.tcp_pose(), 0.06))
             if float(self.hinge.qpos[0]) > np.deg2rad(90.0):
