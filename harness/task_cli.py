@@ -133,9 +133,10 @@ def table(tasks: list[str], episodes: int, seed_start: int | None, out: Path, ti
     for task in tasks:
         s = check(task, episodes, seed_start, None, None)
         summaries.append(s)
-        # write as we go: an interrupted table keeps the tasks already checked
+        # write as we go: an interrupted table keeps the tasks already checked (the summaries
+        # only; per-episode rows are raw data and stay out of results/)
         out.parent.mkdir(parents=True, exist_ok=True)
-        out.with_suffix(".json").write_text(json.dumps(summaries, indent=1))
+        out.with_suffix(".json").write_text(json.dumps([{k: v for k, v in x.items() if k != "per_episode"} for x in summaries], indent=1))
     wall = time.perf_counter() - t0
     lines = [f"# {title}", "",
              f"Command: `{command}`  ", f"Commit: {commit}  ", f"Machine: {machine_line()}  ",

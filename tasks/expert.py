@@ -247,8 +247,6 @@ class ExpertRunner:
             plan: Iterator = self.task.expert()
             for seg in plan:
                 self.run_segment(seg)
-                if isinstance(seg, (Plan, Line, Arc, Path)):
-                    self.commanded = self.commanded
             self.hold(SETTLE_STEPS)
         except ExpertFailure as e:
             reason, detail = e.reason, e.detail
