@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # One-command setup, idempotent: system packages, the project venv, the Rust extension.
 # A second run that finds everything in place finishes in seconds.
+# SETUP_FORCE_SYSTEM=1 reruns the system-package step even when it looks satisfied.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 ROOT=$(pwd)
@@ -23,7 +24,7 @@ mesa_ok() {
   v=$(dpkg-query -W -f='${Version}' mesa-vulkan-drivers 2>/dev/null || true)
   [ -n "$v" ] && dpkg --compare-versions "$v" ge 24.3 && dpkg-query -W libvulkan1 >/dev/null 2>&1
 }
-if mesa_ok; then
+if mesa_ok && [ -z "${SETUP_FORCE_SYSTEM:-}" ]; then
   log "system: mesa-vulkan-drivers $(dpkg-query -W -f='${Version}' mesa-vulkan-drivers) ok"
 else
   log "system: installing software Vulkan (mesa-vulkan-drivers from bookworm-backports, libvulkan1)"
