@@ -119,13 +119,10 @@ def plan_to_pose(planner, task, qpos, goal_world, dt: float, ignore=()):
     if not solutions:
         raise ExpertFailure("ik_failed", f"no joint solution for {np.round(goal_world, 3).tolist()}: {status}")
     arm = len(planner.move_group_joint_indices)
-    lim = np.asarray(planner.joint_limits)[:arm]
 
     def score(s):
         # prefer room to move (distance to the nearest joint limit), then short paths
-        s = np.asarray(s)[:arm]
-        margin = np.min(np.minimum(s - lim[:, 0], lim[:, 1] - s))
-        return min(margin, 0.6) - 0.05 * np.linalg.norm(s - qpos[:arm])
+        return min(joint_margin(planner, s), 0.6) - 0.05 * np.linalg.norm(np.asarray(s)[:arm] - qpos[:arm])
 
     solutions = sorted(solutions, key=score, reverse=True)
     with stdout_to_stderr():
@@ -150,6 +147,16 @@ def plan_to_pose(planner, task, qpos, goal_world, dt: float, ignore=()):
 
 
 
+def joint_margin(planner, qpos) -> float:
+    """Distance (radians) from a joint configuration to the nearest joint limit of the arm."""
+    import numpy as np
+
+    arm = len(planner.move_group_joint_indices)
+    q = np.asarray(qpos)[:arm]
+    lim = np.asarray(planner.joint_limits)[:arm]
+    return float(np.min(np.minimum(q - lim[:, 0], lim[:, 1] - q)))
+
+
 @functools.lru_cache(maxsize=1)
 def _shared_planner():
     return panda_planner()
@@ -170,5 +177,4 @@ def reach_margin(task, pose_world) -> float:
         _, solutions = planner.IK(goal, qpos, n_init_qpos=30, threshold=2e-3)
     if not solutions:
         return -np.inf
-    lim = np.asarray(planner.joint_limits)[:7]
-    return max(float(np.min(np.minimum(np.asarray(s)[:7] - lim[:, 0], lim[:, 1] - np.asarray(s)[:7]))) for s in solutions)
+    return max(joint_margin(planner, s) for s in solutions)

@@ -98,9 +98,9 @@ class RigTask(BaseEnv):
 
     def tcp_pose(self) -> np.ndarray:
         """The end-effector (TCP) pose in the world, [x, y, z, qw, qx, qy, qz]."""
-        p = self.agent.tcp.pose
-        out = np.concatenate([p.p[0].cpu().numpy(), p.q[0].cpu().numpy()]).astype(np.float64)
-        return out if out[3] >= 0 else np.concatenate([out[:3], -out[3:]])
+        from harness import control
+
+        return control.tcp_pose(self)
 
     def is_success(self) -> bool:
         return bool(np.asarray(self.evaluate()["success"]).reshape(-1)[0])
