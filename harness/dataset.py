@@ -59,7 +59,7 @@ def read_episode(path: str | Path) -> dict:
     return ep
 
 
-def _camera_arrays(path, ep, step: int) -> dict:
+def camera_arrays(path, ep, step: int) -> dict:
     ns = S.step_ns(step, ep["key"]["control_freq"])
     frame = ep["frames"].get(ns)
     cams = ep["key"]["cameras"]
@@ -97,7 +97,7 @@ def episode_samples(path: str | Path, segment_length: int = SEGMENT_LENGTH) -> l
     feats = S.unb64(ep["instruction"]["token_features"], "<f4", (ep["instruction"]["tokens"], ep["instruction"]["features"]))
     samples = []
     for a, b in zip(bounds[:-1], bounds[1:]):
-        obs = _camera_arrays(path, ep, a)
+        obs = camera_arrays(path, ep, a)
         samples.append({
             "episode": Path(path).name, "start": a, "end": b,
             **obs,

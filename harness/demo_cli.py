@@ -16,7 +16,7 @@ def contact_sheet(ep: dict, out: Path) -> Path:
     from PIL import Image
 
     from harness import mcap_schemas as S
-    from harness.dataset import _camera_arrays
+    from harness.dataset import camera_arrays
 
     tcp = np.asarray([m["tcp_pose"][:3] for m in ep["robot_state"]])
     steps = [0] + list(ep["keyframes"]["indices"])
@@ -24,7 +24,7 @@ def contact_sheet(ep: dict, out: Path) -> Path:
     cams = ep["key"]["cameras"]
     columns = []
     for step, reason in zip(steps, reasons):
-        obs = _camera_arrays(ep["path"], ep, step)
+        obs = camera_arrays(ep["path"], ep, step)
         tiles = []
         for i, cam in enumerate(cams):
             img = np.ascontiguousarray(obs["images"][i].copy())
