@@ -27,6 +27,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import multiprocessing as mp
+import os
 import sys
 import time
 import tomllib
@@ -211,6 +212,9 @@ def run(spec: Spec, progress: bool = True, log=None) -> dict:
         eta = elapsed / done * (len(jobs) - done) if done else 0
         bar.set_postfix_str(f"running: {', '.join(running) or '-'}; ~{eta / 60:.0f} min left", refresh=True)
 
+    # one libtorch/OpenMP thread pool per worker, not one per core per worker: oversubscribed
+    # pools spin against each other (training ran several times slower on 2 cores)
+    os.environ.setdefault("OMP_NUM_THREADS", str(max(1, (os.cpu_count() or 1) // spec.workers)))
     with mp.get_context("spawn").Pool(spec.workers, maxtasksperchild=1) as pool:
         while len(state) < len(jobs):
             for j in jobs:
