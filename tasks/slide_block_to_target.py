@@ -70,6 +70,10 @@ class SlideBlockToTarget(RigTask):
     PUSH_TCP_Z = 0.02  # m, TCP height in the push: finger ends 1 cm above the table
     APPROACH_Z = 0.10  # m, TCP height above the run-up point before going down
     GRIP_HALF_CLOSED = 0.5  # openness
+    # m, world x of the block's start: nearer the robot the run-up point folds the elbow to
+    # within 0.2 rad of its limit, where pd_ee_pose drifts off the push line (94% -> see
+    # results/expert_check.md); from -0.04 every approach keeps >= 0.38 rad (reach_margin)
+    FRAME_X = (-0.04, 0.08)
     PUSH_RUN_UP = PUSH - TARGET_DISTANCE  # m of the push before the fingers touch the block
 
     # -- scene -------------------------------------------------------------------------
@@ -84,7 +88,7 @@ class SlideBlockToTarget(RigTask):
         super()._initialize_episode(env_idx, options)
         rng = self.rng
         self.yaw = rng.uniform(-np.deg2rad(40), np.deg2rad(40))
-        self.frame = sapien.Pose(p=[rng.uniform(-0.12, 0.0), rng.uniform(-0.15, 0.15), 0.0], q=build.yaw_quat(self.yaw))
+        self.frame = sapien.Pose(p=[rng.uniform(*self.FRAME_X), rng.uniform(-0.15, 0.15), 0.0], q=build.yaw_quat(self.yaw))
         self.block.set_pose(self.frame * sapien.Pose(p=[0.0, 0.0, self.BLOCK_HALF]))
         self.block.set_linear_velocity(torch.zeros(1, 3))
         self.block.set_angular_velocity(torch.zeros(1, 3))

@@ -21,10 +21,14 @@ from tasks import build, expert
 from tasks.base import RigTask
 from tasks.registry import env_id
 
-# From the front, pitched 30 degrees down, fingers closing on the body's sides (socket y):
-# a top-down hand would hit the wall. Columns: the hand's x, y, z in the socket frame.
-GRASP_ROT = Rotation.from_euler("y", 30, degrees=True) * Rotation.from_matrix(
-    [[0.0, 0.0, 1.0], [0.0, 1.0, 0.0], [-1.0, 0.0, 0.0]]
+# From the front, pitched 45 degrees down, fingers closing on the body's sides (socket y);
+# a top-down hand would hit the wall. Columns: the hand's x, y, z in the socket frame. The
+# hand's x points up as in the Panda's rest posture (wrist joint 7 near its middle); with it
+# pointing down and a 30-degree pitch, joints 6 and 7 reached their limits in the pull and
+# the controller drifted 4 cm off the pull line (47/50). Pitch 45 at SOCKET_Z 0.25 keeps
+# >= 0.43 rad to every limit over the pull (16 seeds; the 50-seed rate is in results/expert_check.md).
+GRASP_ROT = Rotation.from_euler("y", 45, degrees=True) * Rotation.from_matrix(
+    [[0.0, 0.0, 1.0], [0.0, -1.0, 0.0], [1.0, 0.0, 0.0]]
 )
 
 
@@ -42,7 +46,7 @@ class UnplugCharger(RigTask):
     BODY_HALF = (0.0125, 0.025, 0.025)  # m, charger body (2.5 deep, 5 wide, 5 tall)
     PRONG_HALF = (0.02, 0.0032, 0.0032)  # m, 4 cm prongs, 6.4 mm square
     CHARGER_MASS = 0.1  # kg
-    SOCKET_Z = 0.12  # m, socket centre above the table
+    SOCKET_Z = 0.25  # m, socket centre above the table (see GRASP_ROT)
     PULL = 0.117  # m, the expert's pull (RLBench)
     SUCCESS_OFFSET = 0.11  # m, centre of the success box in front of the plugged position
     SUCCESS_HALF = 0.025  # m, the 5 cm success box
