@@ -7,7 +7,7 @@ export LIBTORCH_USE_PYTORCH := 1
 export PATH := $(CURDIR)/$(VENV)/bin:$(PATH)
 export VIRTUAL_ENV := $(CURDIR)/$(VENV)
 
-.PHONY: setup test test-rust test-python benchmark doctor clean
+.PHONY: setup test test-rust test-python benchmark ablation doctor clean
 
 setup:
 	bash scripts/setup.sh
@@ -27,6 +27,11 @@ doctor: setup
 # sweep (benchmarks/$(PRESET).toml); TASKS="a b" restricts it to some tasks.
 benchmark: setup
 	TASKS="$(TASKS)" bash scripts/benchmark.sh $(PRESET)
+
+# one factor of one method varied on a benchmark's tasks (benchmarks/ablations/*.toml),
+# reported in results/ablations/NAME
+ablation: setup
+	bash scripts/ablation.sh $(SPEC)
 
 clean:
 	rm -rf target $(VENV)

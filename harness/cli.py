@@ -44,6 +44,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--workers", type=int, default=1)
     p.add_argument("--all-frames", action="store_true", help="camera images at every control step, not only keyframes")
     p.add_argument("--resolution", type=int, default=None)
+    p.add_argument("--detour", type=float, default=0.0, metavar="M",
+                   help="two-mode demos: free moves pass M metres to one side of their midpoint (default 0: off)")
+    p.add_argument("--detour-sign", type=int, choices=(-1, 1), default=None,
+                   help="the detour's side: +1 over the straight line, -1 under it (default: drawn from each seed)")
     _add_json(p)
     p = d.add_parser("inspect", help="episode key, keyframes, channels, and a contact-sheet PNG")
     p.add_argument("path")

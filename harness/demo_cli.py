@@ -90,7 +90,8 @@ def main(args) -> int:
 
         try:
             outcomes = demos.record(args.task, args.episodes, Path(args.out), args.seed_start, args.workers,
-                                    args.all_frames, args.resolution, progress=not args.json)
+                                    args.all_frames, args.resolution, progress=not args.json,
+                                    detour=args.detour, detour_sign=args.detour_sign)
         except (KeyError, ValueError) as e:
             print(f"error: {e.args[0] if e.args else e}", file=sys.stderr)
             return 2

@@ -26,6 +26,7 @@ from harness.keyframes import extract_keyframes
 from tasks import registry, rig
 
 PARTIAL_SUFFIX = ".partial"
+DETOUR_STREAM = 7  # random stream of the detour side (apart from the task's own draws)
 
 
 def episode_name(task: str, variation: int, seed: int) -> str:
@@ -115,7 +116,13 @@ def _camera_messages(obs_arrays: dict, step: int, freq: float) -> list[tuple[str
     return out
 
 
-def record_episode(env, task: str, variation: int, seed: int, out_dir: Path, all_frames: bool, encoder) -> RecordOutcome:
+def detour_side(seed: int) -> int:
+    """The side (+1 over, -1 under) of a detoured demonstration, a pure function of its seed."""
+    return 1 if np.random.default_rng([seed, DETOUR_STREAM]).random() < 0.5 else -1
+
+
+def record_episode(env, task: str, variation: int, seed: int, out_dir: Path, all_frames: bool, encoder,
+                   detour: float = 0.0, detour_sign: int | None = None) -> RecordOutcome:
     from harness.observation import rig_observation
     from tasks.expert import ExpertRunner
 
@@ -124,7 +131,8 @@ def record_episode(env, task: str, variation: int, seed: int, out_dir: Path, all
     env.reset(seed=seed, options={"variation": variation})
     u.skip_observation = True
     states = [u.get_state().clone()]
-    runner = ExpertRunner(env)
+    sign = detour_side(seed) if detour_sign is None else detour_sign
+    runner = ExpertRunner(env, detour=detour, detour_sign=sign)
     runner.on_step = lambda r: states.append(u.get_state().clone())
     result = runner.run()
     if not result.success_once:
@@ -141,7 +149,8 @@ def record_episode(env, task: str, variation: int, seed: int, out_dir: Path, all
         w = EpisodeWriter(f, u.camera_names)
         w.add(S.TOPIC_EPISODE, {"format_version": S.FORMAT_VERSION, "task": task, "variation": variation, "seed": seed,
                                 "instruction": u.instruction, "control_freq": freq, "cameras": list(u.camera_names),
-                                "resolution": u.resolution}, 0)
+                                "resolution": u.resolution,
+                                "detour": {"distance": detour, "sign": sign, **runner.detours} if detour else None}, 0)
         w.add(S.TOPIC_INSTRUCTION, {"text": u.instruction, "encoder": encoder.name, "tokens": int(feats.shape[0]),
                                     "features": int(feats.shape[1]), "token_features": S.b64(feats.astype("<f4")),
                                     "mask": [bool(m) for m in mask]}, 0)
@@ -168,7 +177,7 @@ def record_episode(env, task: str, variation: int, seed: int, out_dir: Path, all
     return RecordOutcome(seed, variation, "recorded", str(final), seconds=time.perf_counter() - t0)
 
 
-def _record_shard(task, jobs, out_dir, all_frames, resolution):
+def _record_shard(task, jobs, out_dir, all_frames, resolution, detour=0.0, detour_sign=None):
     from harness.text import TextEncoder
 
     env, _ = registry.make_env(task, obs_mode="rgb+depth+segmentation", resolution=resolution)
@@ -176,7 +185,7 @@ def _record_shard(task, jobs, out_dir, all_frames, resolution):
     outcomes = []
     try:
         for variation, seed in jobs:
-            outcomes.append(record_episode(env, task, variation, seed, Path(out_dir), all_frames, encoder))
+            outcomes.append(record_episode(env, task, variation, seed, Path(out_dir), all_frames, encoder, detour, detour_sign))
             yield outcomes[-1]
     finally:
         env.close()
@@ -187,9 +196,12 @@ def _shard_worker(args):
 
 
 def record(task: str, episodes: int, out_dir: Path, seed_start: int | None = None, workers: int = 1,
-           all_frames: bool = False, resolution: int | None = None, progress: bool = True) -> list[RecordOutcome]:
+           all_frames: bool = False, resolution: int | None = None, progress: bool = True,
+           detour: float = 0.0, detour_sign: int | None = None) -> list[RecordOutcome]:
     """Record `episodes` successful-or-not expert attempts on consecutive seeds; failed
-    attempts are reported, not written. Complete files already present are skipped."""
+    attempts are reported, not written. Complete files already present are skipped.
+    `detour` > 0 records two-mode demonstrations (ExpertRunner's detour; the side from
+    `detour_sign`, or drawn from each seed when None)."""
     cls = registry.task_class(task)
     seed_start = registry.TRAIN_SEED_START if seed_start is None else seed_start
     resolution = resolution or rig.RESOLUTIONS["cpu"]
@@ -208,7 +220,7 @@ def record(task: str, episodes: int, out_dir: Path, seed_start: int | None = Non
 
     bar = tqdm(total=episodes, initial=len(outcomes), desc=f"record {task}", unit="ep", disable=not progress, file=sys.stderr)
     if workers <= 1 or len(todo) <= 1:
-        for o in _record_shard(task, todo, out_dir, all_frames, resolution):
+        for o in _record_shard(task, todo, out_dir, all_frames, resolution, detour, detour_sign):
             outcomes.append(o)
             bar.update(1)
     else:
@@ -216,7 +228,7 @@ def record(task: str, episodes: int, out_dir: Path, seed_start: int | None = Non
 
         shards = [todo[i::workers] for i in range(workers)]
         with mp.get_context("spawn").Pool(workers) as pool:
-            for shard in pool.imap_unordered(_shard_worker, [(task, s, str(out_dir), all_frames, resolution) for s in shards if s]):
+            for shard in pool.imap_unordered(_shard_worker, [(task, s, str(out_dir), all_frames, resolution, detour, detour_sign) for s in shards if s]):
                 for o in shard:
                     outcomes.append(RecordOutcome(**o))
                     bar.update(1)

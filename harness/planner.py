@@ -91,6 +91,65 @@ def scene_obstacles(task, ignore=()):
     return objects
 
 
+def _prepare(planner, task, ignore=()):
+    """Load the scene's obstacles into the planner (whose world is the robot base frame);
+    returns the base pose in the world."""
+    import sapien
+    from mplib.pymp.collision_detection import fcl
+
+    root = task.agent.robot.pose
+    root = sapien.Pose(p=root.p[0].cpu().numpy(), q=root.q[0].cpu().numpy())
+    for name in list(planner.planning_world.get_normal_object_names()):
+        planner.remove_normal_object(name)
+    for name, geom, world in scene_obstacles(task, ignore=tuple(ignore) + tuple(getattr(task, "PLANNER_IGNORE", ()))):
+        p = root.inv() * world
+        planner.set_normal_object(name, fcl.CollisionObject(geom, p.p, p.q))
+    return root
+
+
+def _ranked_solutions(planner, root, pose_world, qpos):
+    """IK solutions for a TCP pose in the world (many restarts, 2 mm tolerance: the
+    controller closes the rest), best first: the nearest to `qpos` among those with room to
+    move (a far one swings the wrist through turns that fling a held object); with no such
+    solution, the most room. Raises ExpertFailure('ik_failed')."""
+    import numpy as np
+    import sapien
+
+    from tasks.expert import ExpertFailure
+
+    goal_base = root.inv() * sapien.Pose(p=pose_world[:3], q=pose_world[3:])
+    status, solutions = solve_ik(planner, np.concatenate([goal_base.p, goal_base.q]), qpos, n_starts=40, threshold=2e-3)
+    if not solutions:
+        raise ExpertFailure("ik_failed", f"no joint solution for {np.round(pose_world, 3).tolist()}: {status}")
+    arm = len(planner.move_group_joint_indices)
+
+    def score(s):
+        roomy = joint_margin(planner, s) >= ROOMY_JOINT_MARGIN
+        return (roomy, -np.linalg.norm(np.asarray(s)[:arm] - qpos[:arm]) if roomy else joint_margin(planner, s))
+
+    return sorted(solutions, key=score, reverse=True)
+
+
+def _tcp_poses(planner, root, qpos, positions, goal_world):
+    """World TCP poses (xyz + wxyz, w >= 0) of a joint path by forward kinematics, the last
+    replaced by the requested goal (FK of the last joint state is within IK tolerance)."""
+    import numpy as np
+    import sapien
+
+    model = planner.robot.get_pinocchio_model()
+    full = np.array(qpos, dtype=np.float64)
+    poses = []
+    for q in positions:
+        full[: len(q)] = q
+        model.compute_forward_kinematics(full)
+        p = model.get_link_pose(planner.move_group_link_id)  # base frame, xyz + wxyz
+        w = root * sapien.Pose(p=p[:3], q=p[3:])
+        poses.append(np.concatenate([w.p, w.q if w.q[0] >= 0 else -w.q]))
+    if poses:
+        poses[-1] = np.asarray(goal_world, dtype=np.float64)
+    return poses
+
+
 def plan_to_pose(planner, task, qpos, goal_world, dt: float, ignore=()):
     """A collision-aware joint path from `qpos` to the TCP pose `goal_world`, returned as
     TCP poses in the world (one per control step). Raises ExpertFailure('planner_failed')."""
@@ -99,34 +158,12 @@ def plan_to_pose(planner, task, qpos, goal_world, dt: float, ignore=()):
 
     from tasks.expert import ExpertFailure
 
-    root = task.agent.robot.pose
-    root = sapien.Pose(p=root.p[0].cpu().numpy(), q=root.q[0].cpu().numpy())
-    goal = sapien.Pose(p=goal_world[:3], q=goal_world[3:])
-    goal_base = root.inv() * goal
-    # the planner's world is the robot base frame: move the obstacles there
-    for name in list(planner.planning_world.get_normal_object_names()):
-        planner.remove_normal_object(name)
-    from mplib.pymp.collision_detection import fcl
-
-    for name, geom, world in scene_obstacles(task, ignore=tuple(ignore) + tuple(getattr(task, "PLANNER_IGNORE", ()))):
-        p = root.inv() * world
-        planner.set_normal_object(name, fcl.CollisionObject(geom, p.p, p.q))
+    root = _prepare(planner, task, ignore)
+    solutions = _ranked_solutions(planner, root, goal_world, qpos)
+    goal_base = root.inv() * sapien.Pose(p=goal_world[:3], q=goal_world[3:])
     goal_vec = np.concatenate([goal_base.p, goal_base.q])
-    # IK with many restarts and a 2 mm tolerance (the controller closes the rest); the
-    # solution chosen by `score`; the straight joint-space line to it when that is
-    # collision-free, else RRTConnect in joint space, else a screw motion.
-    status, solutions = solve_ik(planner, goal_vec, qpos, n_starts=40, threshold=2e-3)
-    if not solutions:
-        raise ExpertFailure("ik_failed", f"no joint solution for {np.round(goal_world, 3).tolist()}: {status}")
-    arm = len(planner.move_group_joint_indices)
-
-    def score(s):
-        # the nearest solution among those with room to move (a far one swings the wrist
-        # through turns that fling a held object); with no such solution, the most room
-        roomy = joint_margin(planner, s) >= ROOMY_JOINT_MARGIN
-        return (roomy, -np.linalg.norm(np.asarray(s)[:arm] - qpos[:arm]) if roomy else joint_margin(planner, s))
-
-    solutions = sorted(solutions, key=score, reverse=True)
+    # the straight joint-space line to the best solution when that is collision-free, else
+    # RRTConnect in joint space, else a screw motion
     with stdout_to_stderr():
         result = straight_joint_plan(planner, qpos, solutions[0], dt)
         # RRTConnect to the best solution first: given several goals it reaches whichever its
@@ -139,19 +176,34 @@ def plan_to_pose(planner, task, qpos, goal_world, dt: float, ignore=()):
             result = planner.plan_screw(goal_vec, qpos, time_step=dt)
         if result["status"] != "Success":
             raise ExpertFailure("planner_failed", f"no plan to {np.round(goal_world, 3).tolist()}: {result['status']}")
-    model = planner.robot.get_pinocchio_model()
-    full = np.array(qpos, dtype=np.float64)
-    poses = []
-    for q in result["position"]:
-        full[: len(q)] = q
-        model.compute_forward_kinematics(full)
-        p = model.get_link_pose(planner.move_group_link_id)  # base frame, xyz + wxyz
-        w = root * sapien.Pose(p=p[:3], q=p[3:])
-        poses.append(np.concatenate([w.p, w.q if w.q[0] >= 0 else -w.q]))
-    # end exactly on the requested goal (FK of the last joint state is within IK tolerance)
-    if poses:
-        poses[-1] = np.asarray(goal_world, dtype=np.float64)
-    return poses
+    return _tcp_poses(planner, root, qpos, result["position"], goal_world)
+
+
+def plan_via_pose(planner, task, qpos, via_world, goal_world, dt: float, ignore=()):
+    """A free move to `goal_world` that passes through the TCP pose `via_world` without
+    stopping there: one time-parametrised joint spline through the start, an IK solution of
+    the via pose and one of the goal (each the best by the ranking above, the goal's taken
+    relative to the via's). Used for demonstrations with two path modes (a detour to either
+    side, `harness demos record --detour`). Raises ExpertFailure('planner_failed') when a
+    leg is blocked: the caller decides whether to fall back to `plan_to_pose`."""
+    import numpy as np
+
+    from tasks.expert import ExpertFailure
+
+    root = _prepare(planner, task, ignore)
+    arm = planner.move_group_joint_indices
+    q_via = _ranked_solutions(planner, root, via_world, qpos)[0]
+    q_goal = _ranked_solutions(planner, root, goal_world, q_via)[0]
+    q0 = np.asarray(qpos, dtype=np.float64)[arm]
+    knots = np.stack([q0, np.asarray(q_via)[arm], np.asarray(q_goal)[arm]])
+    with stdout_to_stderr():
+        _, position, _, _, _ = planner.TOPP(knots, dt)
+    # the spline bends away from the two joint-space lines: check what will be executed
+    for q in position:
+        planner.planning_world.set_qpos_all(np.asarray(q, dtype=np.float64))
+        if planner.planning_world.collide_full():
+            raise ExpertFailure("planner_failed", f"the detour through {np.round(via_world[:3], 3).tolist()} is blocked")
+    return _tcp_poses(planner, root, qpos, position, goal_world)
 
 
 ROOMY_JOINT_MARGIN = 0.3  # rad to the nearest joint limit: a goal configuration with room to move

@@ -61,11 +61,15 @@ def apply_override(cfg: dict, item: str) -> None:
 
 def segment_summary(errors: list[dict]) -> dict:
     cm = lambda key: np.array([e[key] for e in errors]) * 100.0  # noqa: E731
+    # the segments from each episode's start: the free moves, where demos recorded with
+    # `--detour` have two modes (the later segments are Cartesian lines and arcs)
+    first = cm("to_nearest_demo_m")[np.array([e["start"] for e in errors]) == 0]
     return {
         "segment_end_to_keypose_cm_median": round(float(np.median(cm("end_to_keypose_m"))), 3),
         "segment_end_to_keypose_cm_p90": round(float(np.percentile(cm("end_to_keypose_m"), 90)), 3),
         "segment_to_own_demo_cm_mean": round(float(np.mean(cm("to_own_demo_m"))), 3),
         "segment_to_nearest_demo_cm_mean": round(float(np.mean(cm("to_nearest_demo_m"))), 3),
+        "first_segment_to_nearest_demo_cm_mean": round(float(np.mean(first)), 3) if len(first) else None,
     }
 
 
@@ -147,7 +151,9 @@ def describe_open_loop(s: dict) -> str:
     if "segment_to_nearest_demo_cm_mean" in s:
         text += (f"\nsegments: end to keypose median {s['segment_end_to_keypose_cm_median']:.2f} cm (p90 "
                  f"{s['segment_end_to_keypose_cm_p90']:.2f}); mean distance to the nearest demo segment "
-                 f"{s['segment_to_nearest_demo_cm_mean']:.2f} cm, to its own {s['segment_to_own_demo_cm_mean']:.2f} cm")
+                 f"{s['segment_to_nearest_demo_cm_mean']:.2f} cm, to its own {s['segment_to_own_demo_cm_mean']:.2f} cm"
+                 + (f"; first segments (free moves) to the nearest demo {s['first_segment_to_nearest_demo_cm_mean']:.2f} cm"
+                    if s.get("first_segment_to_nearest_demo_cm_mean") is not None else ""))
     return text
 
 

@@ -104,16 +104,18 @@ def _cell(k, n, lo, hi) -> str:
     return f"{100 * k / n:.0f}% ({k}/{n}) [{100 * lo:.0f}, {100 * hi:.0f}]"
 
 
-def group_table(pt, tasks: list[str], camera: str, reported: dict) -> list[str]:
-    """A Markdown table: methods as rows, tasks as columns, plus the pooled mean."""
+def group_table(pt, tasks: list[str], camera: str, reported: dict, methods: list[str] | None = None,
+                header: str = "method") -> list[str]:
+    """A Markdown table: methods (or ablation arms) as rows, tasks as columns, plus the
+    pooled mean."""
     import polars as pl
 
     part = pt.filter(pl.col("camera") == camera)
     tasks = [t for t in tasks if t in set(part["task"])]
     if not tasks:
         return []
-    methods = [m for m in METHOD_ORDER if m in set(part["method"])]
-    lines = ["| method | " + " | ".join(tasks) + " | mean (pooled) |", "| --- |" + " --- |" * (len(tasks) + 1)]
+    methods = [m for m in (methods or METHOD_ORDER) if m in set(part["method"])]
+    lines = [f"| {header} | " + " | ".join(tasks) + " | mean (pooled) |", "| --- |" + " --- |" * (len(tasks) + 1)]
     for m in methods:
         cells, kk, nn = [], 0, 0
         for t in tasks:
@@ -212,6 +214,53 @@ def plots(pt, out: Path) -> list[str]:
     return written
 
 
+def _provenance(df) -> list[str]:
+    commits = sorted(x for x in set(df["commit_id"].drop_nulls().to_list()))
+    machines = sorted(x for x in set(df["machine"].drop_nulls().to_list()))
+    return [f"- commit: {', '.join(commits) or '-'}; machine: {'; '.join(machines) or '-'}"]
+
+
+def build_ablation(df, meta: dict, out: Path, title: str, command: str | None = None, wall: str | None = None) -> dict:
+    """An ablation store (harness sweep of an ablation spec): one table with the arms as
+    rows, and each arm paired with the default arm on the same episodes."""
+    import polars as pl
+
+    pt = per_task(df)
+    pr = paired(df)
+    pt.write_csv(out / "per_task.csv")
+    tasks = sorted(set(df["task"]))
+    default = meta["default_arm"]
+    kind = ("an inference setting: one trained checkpoint per task, evaluated at each value" if meta["kind"] == "inference"
+            else "a training setting: the default arm is the base benchmark's checkpoint, every other value trains its own")
+    lines = [f"# {title}", "",
+             f"- factor: `{meta['factor']}` of {meta['method']} ({kind}); values: "
+             + ", ".join(f"`{json.dumps(v)}`" + (" (default)" if v == meta["default"] else "") for v in meta["values"]),
+             f"- base benchmark: {meta['base']} (its demos and checkpoints); cameras: {meta['camera']}",
+             f"- episodes per task and arm: {', '.join(map(str, sorted(set(pt['n'].to_list()))))} (paired: the same episode keys)",
+             ] + _provenance(df)
+    if command:
+        lines.append(f"- command: `{command}`" + (f" (wall time {wall})" if wall else ""))
+    lines += ["", "## Success per arm", "", *group_table(pt, tasks, meta["camera"], {}, methods=meta["arms"], header="arm"), ""]
+    if pr.height:
+        vs = pr.filter((pl.col("method_a") == default) | (pl.col("method_b") == default))
+        lines += [f"## Each arm against the default ({default}; McNemar exact test, difference arm - default with a 95% interval)", "",
+                  "| task | arm | n | arm only | default only | arm - default (points) | p |", "| --- | --- | --- | --- | --- | --- | --- |"]
+        for r in vs.sort(["task", "method_a", "method_b"]).iter_rows(named=True):
+            flip = r["method_a"] == default  # report as arm - default
+            arm = r["method_b"] if flip else r["method_a"]
+            a_only, d_only = (r["b_only"], r["a_only"]) if flip else (r["a_only"], r["b_only"])
+            d, lo, hi = (-r["difference"], -r["diff_hi"], -r["diff_lo"]) if flip else (r["difference"], r["diff_lo"], r["diff_hi"])
+            lines.append(f"| {r['task']} | {arm} | {r['n']} | {a_only} | {d_only} | {100 * d:.0f} [{100 * lo:.0f}, {100 * hi:.0f}] | {r['mcnemar_p']:.3f} |")
+        lines.append("")
+    lines += ["## Failures and time", "", "| task | arm | failures | s / episode |", "| --- | --- | --- | --- |"]
+    for r in pt.iter_rows(named=True):
+        lines.append(f"| {r['task']} | {r['method']} | {r['failures'] or '-'} | {r['s_per_episode']:.1f} |")
+    lines.append("")
+    (out / "README.md").write_text("\n".join(lines))
+    return {"out": str(out / "README.md"), "rows": df.height, "tasks": tasks, "methods": meta["arms"], "plots": [],
+            "csv": [str(out / "per_task.csv")]}
+
+
 def build(results_path: str, out_dir: str, title: str, label: str | None = None, demos: str | None = None,
           command: str | None = None, wall: str | None = None) -> dict:
     import polars as pl
@@ -223,6 +272,10 @@ def build(results_path: str, out_dir: str, title: str, label: str | None = None,
     if df.height == 0:
         raise ValueError(f"{results_path}: no episodes stored; run harness eval or harness sweep first")
     out = Path(out_dir)
+    meta_path = Path(results_path).with_name("ablation.json")
+    if meta_path.exists():
+        out.mkdir(parents=True, exist_ok=True)
+        return build_ablation(df, json.loads(meta_path.read_text()), out, title, command, wall)
     out.mkdir(parents=True, exist_ok=True)
     pt = per_task(df)
     pr = paired(df)
@@ -239,8 +292,6 @@ def build(results_path: str, out_dir: str, title: str, label: str | None = None,
     episodes = sorted(set(pt["n"].to_list()))
     seeds = sorted(x for x in set(df["train_seed"].drop_nulls().to_list()))
     presets = sorted(x for x in set(df["preset"].drop_nulls().to_list()))
-    commits = sorted(x for x in set(df["commit_id"].drop_nulls().to_list()))
-    machines = sorted(x for x in set(df["machine"].drop_nulls().to_list()))
     lines = [f"# {title}", ""]
     if label:
         lines += [f"**{label}**", ""]
@@ -248,7 +299,7 @@ def build(results_path: str, out_dir: str, title: str, label: str | None = None,
         f"- episodes per task and method: {', '.join(map(str, episodes))} (paired: every method sees the same episode keys;"
         f" test seeds from {registry.TEST_SEED_START})",
         f"- training seeds: {', '.join(map(str, seeds)) or '-'}; preset: {', '.join(presets) or '-'}; demos per task: {demos or 'see the sweep spec'}",
-        f"- commit: {', '.join(commits) or '-'}; machine: {'; '.join(machines) or '-'}",
+        *_provenance(df),
         "- success = the task's test held at some control step (success_once, as RLBench); cells: rate (k/n) [Wilson 95% interval];"
         " the checkpoint evaluated is the last one of training",
     ]

@@ -20,6 +20,24 @@ The spec is TOML:
     out = "runs/sweep/smoke"         # demos/, checkpoints/, results.sqlite, sweep.log
     workers = 2
     steps = { act3d_planner = 20 }   # optional: training steps per method
+
+An ablation spec (it has a `factor`) varies one setting of one method on some tasks of a
+benchmark spec (`base`), reusing that benchmark's demos and trained checkpoints:
+
+    name = "ghost_points"
+    base = "benchmarks/cpu.toml"
+    tasks = ["open_fridge"]
+    method = "chained_diffuser"
+    factor = "ghost.inference_points"   # an inference setting: the same checkpoint, evaluated per value
+    values = [[1000, 500, 500], [4000, 2000, 2000]]
+    default = [4000, 2000, 2000]        # the base's value: every other arm is paired with it
+    episodes = 10
+    out = "runs/ablations/ghost_points"
+
+Any other factor is a training setting (a config key, e.g. "diffuser.segment_length"): each
+value other than the default trains its own checkpoint (from the base's keypose head where
+the method has one). Each arm's rows are stored under the method label
+"METHOD FACTOR=VALUE", so the report pairs arms on the same episodes like methods.
 """
 
 from __future__ import annotations
@@ -138,6 +156,111 @@ def plan(spec: Spec) -> list[Job]:
     return jobs
 
 
+INFERENCE_FACTORS = ("ghost.inference_points",)  # settable on a trained checkpoint
+
+
+def arm_label(method: str, factor: str, value) -> str:
+    """The results-store method label of one ablation arm."""
+    return f"{method} {factor}={json.dumps(value, separators=(',', ':'))}"
+
+
+@dataclasses.dataclass
+class Ablation:
+    name: str
+    base: str
+    tasks: list[str]
+    method: str
+    factor: str
+    values: list
+    default: object
+    episodes: int
+    out: str
+    workers: int = 1
+    train_seed: int = 0
+    camera: str = "default"
+    steps: int | None = None  # training steps of the arms that train (default: the base's for the method)
+
+    @staticmethod
+    def load(path: str | Path) -> "Ablation":
+        try:
+            raw = tomllib.loads(Path(path).read_text())
+        except (OSError, tomllib.TOMLDecodeError) as e:
+            raise ValueError(f"{path}: cannot read the ablation spec ({e})") from e
+        fields = {f.name for f in dataclasses.fields(Ablation)}
+        unknown, missing = set(raw) - fields, {f.name for f in dataclasses.fields(Ablation) if f.default is dataclasses.MISSING} - set(raw)
+        if unknown or missing:
+            raise ValueError(f"{path}: " + "; ".join(filter(None, [unknown and f"unknown keys {sorted(unknown)}",
+                                                                   missing and f"missing keys {sorted(missing)}"])))
+        ab = Ablation(**raw)
+        base = ab.base_spec()
+        if ab.method not in METHODS:
+            raise ValueError(f"{path}: method {ab.method!r}; an ablation varies a learned method: {', '.join(METHODS)}")
+        if ab.method not in base.methods:
+            raise ValueError(f"{path}: the base spec {ab.base} does not train {ab.method}")
+        outside = [t for t in ab.tasks if t not in base.tasks]
+        if outside:
+            raise ValueError(f"{path}: tasks {outside} are not in the base spec {ab.base}")
+        if ab.default not in ab.values:
+            raise ValueError(f"{path}: default {ab.default!r} is not among the values {ab.values}")
+        if ab.camera not in CAMERAS:
+            raise ValueError(f"{path}: unknown camera setting {ab.camera!r}; use {', '.join(CAMERAS)}")
+        if ab.factor not in INFERENCE_FACTORS:
+            import chained_policy as cp
+
+            from harness.policy_cli import apply_override
+
+            cfg = cp.default_config(base.preset, ab.method)
+            for v in ab.values:
+                try:
+                    apply_override(cfg, f"{ab.factor}={json.dumps(v)}")
+                    cp.validate_config(cfg)
+                except Exception as e:  # noqa: BLE001 - said with the spec's name
+                    raise ValueError(f"{path}: {ab.factor}={v!r}: {e}") from e
+        return ab
+
+    def base_spec(self) -> Spec:
+        return Spec.load(self.base)
+
+    def arms(self) -> list[str]:
+        return [arm_label(self.method, self.factor, v) for v in self.values]
+
+
+def plan_ablation(ab: Ablation) -> list[Job]:
+    """The base's demo and training jobs these arms need (idempotent: done ones return at
+    once), the arms' own training jobs, and one evaluation job per (task, arm)."""
+    base = ab.base_spec()
+    base.tasks = list(ab.tasks)
+    base.methods = [m for m in base.methods if m in (ab.method, "act3d_planner")]
+    base.train_seeds = [ab.train_seed]
+    jobs = [j for j in plan(base) if j.kind != "eval"]
+    seed = ab.train_seed
+    for task in ab.tasks:
+        base_ckpt = str(Path(base.out) / "checkpoints" / task / ab.method / f"seed{seed}")
+        for value, arm in zip(ab.values, ab.arms()):
+            ghost_points, ckpt, after = None, base_ckpt, f"train {task} {ab.method} seed{seed}"
+            if ab.factor in INFERENCE_FACTORS:
+                ghost_points = value
+            elif value != ab.default:
+                tag = json.dumps(value, separators=(",", ":"))
+                ckpt = str(Path(ab.out) / "checkpoints" / task / ab.method / f"{ab.factor}={tag}" / f"seed{seed}")
+                init_from = None
+                deps = [f"demos {task}"]
+                if ab.method in ("chained_diffuser", "act3d_regression") and "act3d_planner" in base.methods:
+                    init_from = str(Path(base.out) / "checkpoints" / task / "act3d_planner" / f"seed{seed}")
+                    deps.append(f"train {task} act3d_planner seed{seed}")
+                after = f"train {task} {arm}"
+                jobs.append(Job("train", after, {"task": task, "method": ab.method, "preset": base.preset, "seed": seed,
+                                                 "demos": str(Path(base.out) / "demos" / task), "out": ckpt,
+                                                 "steps": ab.steps or base.steps.get(ab.method), "init_from": init_from,
+                                                 "overrides": {ab.factor: value}}, deps))
+            jobs.append(Job("eval", f"eval {task} {arm} {ab.camera}",
+                            {"task": task, "method": ab.method, "checkpoint": ckpt, "episodes": ab.episodes,
+                             "camera_perturb": ab.camera == "perturbed", "results": str(Path(ab.out) / "results.sqlite"),
+                             "seed_start": base.seed_start, "macro_budget": base.macro_budget,
+                             "arm": arm, "ghost_points": ghost_points}, [after]))
+    return jobs
+
+
 def run_job(job: Job) -> dict:
     """Run one job in this process; returns what it did. Idempotent."""
     t0 = time.perf_counter()
@@ -160,12 +283,19 @@ def run_job(job: Job) -> dict:
         cfg["training"]["seed"] = a["seed"]
         if a["steps"]:
             cfg["training"]["steps"] = a["steps"]
+        if a.get("overrides"):
+            from harness.policy_cli import apply_override
+
+            for key, value in a["overrides"].items():
+                apply_override(cfg, f"{key}={json.dumps(value)}")
         summary = cp.train(cfg, [a["demos"]], a["out"], commit=git_commit(), init_from=a["init_from"])
         info = {"steps_done": summary["steps_done"], "resumed_from": summary["resumed_from"]}
     elif job.kind == "eval":
         from harness import eval_cli
 
-        policy = eval_cli.make_policy(a["method"], a["checkpoint"])
+        policy = eval_cli.make_policy(a["method"], a["checkpoint"], a.get("ghost_points"))
+        if a.get("arm"):
+            policy.method = a["arm"]  # an ablation arm: its own label in the results store
         camera = "perturbed" if a["camera_perturb"] else "default"
         keys = eval_cli.episode_keys(a["task"], a["episodes"], a["seed_start"])
         todo = eval_cli.pending_keys(a["results"], a["task"], a["method"], policy.checkpoint_hash, camera, keys)
@@ -186,13 +316,20 @@ def _worker(job: Job):
         return job.name, False, {"error": f"{type(e).__name__}: {e}", "trace": traceback.format_exc(limit=4)[-1500:]}
 
 
-def run(spec: Spec, progress: bool = True, log=None) -> dict:
+def run(spec: Spec | Ablation, progress: bool = True, log=None) -> dict:
     """Run every job whose dependencies succeeded, `spec.workers` at a time."""
     from tqdm import tqdm
 
-    jobs = plan(spec)
+    jobs = plan_ablation(spec) if isinstance(spec, Ablation) else plan(spec)
     by_name = {j.name: j for j in jobs}
     Path(spec.out).mkdir(parents=True, exist_ok=True)
+    if isinstance(spec, Ablation):
+        # what `harness report` needs to lay the store out as an ablation table
+        (Path(spec.out) / "ablation.json").write_text(json.dumps({
+            "name": spec.name, "base": spec.base, "method": spec.method, "factor": spec.factor,
+            "values": spec.values, "default": spec.default, "arms": spec.arms(),
+            "default_arm": arm_label(spec.method, spec.factor, spec.default), "camera": spec.camera,
+            "kind": "inference" if spec.factor in INFERENCE_FACTORS else "training"}, indent=1))
     log_path = Path(spec.out) / "sweep.log"
     state = {}  # name -> "ok" | "failed" | "skipped"
     running = {}
@@ -241,12 +378,21 @@ def run(spec: Spec, progress: bool = True, log=None) -> dict:
             "results": str(Path(spec.out) / "results.sqlite"), "seconds": round(time.perf_counter() - t0, 1)}
 
 
+def load(path: str | Path) -> Spec | Ablation:
+    """A benchmark spec, or an ablation spec (one with a `factor`)."""
+    try:
+        raw = tomllib.loads(Path(path).read_text())
+    except (OSError, tomllib.TOMLDecodeError) as e:
+        raise ValueError(f"{path}: cannot read the sweep spec ({e})") from e
+    return Ablation.load(path) if "factor" in raw else Spec.load(path)
+
+
 def main(args) -> int:
     if args.backend == "ray":
         print("error: the Ray backend is not built yet; run with --backend local (the default)", file=sys.stderr)
         return 2
     try:
-        spec = Spec.load(args.spec)
+        spec = load(args.spec)
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

@@ -31,6 +31,7 @@ SETTLE_STEPS = 5  # control steps held after every segment (the arm stops: a key
 REACH_TOLERANCE = 0.005  # m: after a move, hold (up to MAX_CATCH_UP steps) until the TCP is this close
 MAX_CATCH_UP = 20
 GRIP_STEPS = 10  # control steps to open or close the gripper
+DETOUR_MIN_MOVE = 0.15  # m: shorter free moves are never detoured (ExpertRunner's `detour`)
 
 
 class ExpertFailure(Exception):
@@ -165,8 +166,14 @@ class ExpertResult:
 class ExpertRunner:
     """Executes a task's expert in its environment and records what happened."""
 
-    def __init__(self, env, max_control_steps: int | None = None):
+    def __init__(self, env, max_control_steps: int | None = None, detour: float = 0.0, detour_sign: int = 1):
+        """`detour` (m): free moves longer than DETOUR_MIN_MOVE pass, without stopping, through
+        a via point that far from their midpoint, perpendicular to the move in its vertical
+        plane: over the straight line for `detour_sign` +1, under it for -1. Demonstrations
+        with two path modes between the same keyposes. 0 (the default): the planner's path."""
         self.env = env
+        self.detour, self.detour_sign = float(detour), int(np.sign(detour_sign) or 1)
+        self.detours = {"taken": 0, "blocked": 0}
         self.task = env.unwrapped
         self.dt = 1.0 / self.task.control_freq
         self.max_steps = max_control_steps or self.task.CONTROL_STEP_BUDGET
@@ -218,16 +225,37 @@ class ExpertRunner:
         return self._planner
 
     def planned_poses(self, goal: np.ndarray, ignore=(), speed_scale: float = 1.0) -> list[np.ndarray]:
-        from harness.planner import plan_to_pose
+        from harness.planner import plan_to_pose, plan_via_pose
 
         qpos = control._np(self.task.agent.robot.get_qpos())[0]
         planner = self.planner()
         vel, acc = np.array(planner.joint_vel_limits), np.array(planner.joint_acc_limits)
         planner.joint_vel_limits, planner.joint_acc_limits = vel * speed_scale, acc * speed_scale
         try:
+            via = self.detour_via(goal)
+            if via is not None:
+                try:
+                    poses = plan_via_pose(planner, self.task, qpos, via, goal, self.dt, ignore=ignore)
+                    self.detours["taken"] += 1
+                    return poses
+                except ExpertFailure:
+                    self.detours["blocked"] += 1  # this move keeps the planner's path
             return plan_to_pose(planner, self.task, qpos, goal, self.dt, ignore=ignore)
         finally:
             planner.joint_vel_limits, planner.joint_acc_limits = vel, acc
+
+    def detour_via(self, goal: np.ndarray) -> np.ndarray | None:
+        """The via pose of a detoured free move from the commanded pose to `goal`, or None."""
+        start = self.commanded
+        move = np.asarray(goal[:3]) - start[:3]
+        if self.detour <= 0 or np.linalg.norm(move) < DETOUR_MIN_MOVE:
+            return None
+        # perpendicular to the move in the vertical plane through it, pointing up (+1: over
+        # the straight line, -1: under it); a vertical move bows along world x
+        up = np.array([0.0, 0.0, 1.0]) * (move @ move) - move * move[2]
+        side = up / np.linalg.norm(up) if np.linalg.norm(up) > 1e-6 * (move @ move) else np.array([1.0, 0.0, 0.0])
+        halfway = Slerp([0.0, 1.0], Rotation.concatenate([rot(start), rot(goal)]))(0.5)
+        return with_rotation(start[:3] + move / 2 + self.detour_sign * self.detour * side, halfway)
 
     def run_segment(self, seg):
         if isinstance(seg, Grip):

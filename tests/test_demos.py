@@ -118,3 +118,47 @@ def test_all_frames_records_every_control_step(tmp_path):
     ep = read_episode(next(tmp_path.glob("*.mcap")))
     assert len(ep["frames"]) == len(ep["robot_state"])  # one camera frame per control step
     assert ep["key"]["resolution"] == 32
+
+
+def _expert_path(env, seed, detour, sign):
+    from tasks.expert import ExpertRunner
+    from harness.keyframes import extract_keyframes
+
+    env.reset(seed=seed, options={"variation": 0})
+    runner = ExpertRunner(env, detour=detour, detour_sign=sign)
+    result = runner.run()
+    tr = result.trajectory
+    keyframes = [k.index for k in extract_keyframes(tr["qvel"][:, :7], tr["gripper_target"])]
+    return result, runner, tr["tcp_pose"][:, :3], keyframes
+
+
+def test_detour_gives_two_path_modes_between_the_same_keyposes(envs):
+    """`--detour`: the free move bows over (+1) or under (-1) its straight line without a
+    stop at the via point, so both demos have the keyframes of the plain expert and the same
+    first keypose, and their paths differ in the middle by about twice the detour."""
+    env = envs("open_fridge")
+    plain, _, path0, keys0 = _expert_path(env, 3, 0.0, 1)
+    runs = {sign: _expert_path(env, 3, 0.08, sign) for sign in (1, -1)}
+    assert plain.success_once
+    mids = {}
+    for sign, (result, runner, path, keys) in runs.items():
+        assert result.success_once, result.detail
+        assert runner.detours == {"taken": 1, "blocked": 0}
+        assert len(keys) == len(keys0), (keys, keys0)  # no extra stop at the via point
+        assert np.linalg.norm(path[keys[0]] - path0[keys0[0]]) < 0.01  # same first keypose
+        # the point of the first move farthest from the start-to-keypose chord
+        a, b = path[0], path[keys[0]]
+        chord = (b - a) / np.linalg.norm(b - a)
+        off = [(p - a) - ((p - a) @ chord) * chord for p in path[: keys[0]]]
+        mids[sign] = off[int(np.argmax([np.linalg.norm(o) for o in off]))]
+        assert 0.05 < np.linalg.norm(mids[sign]) < 0.12, np.linalg.norm(mids[sign])
+    assert mids[1][2] > 0 > mids[-1][2]  # over, then under
+    assert np.linalg.norm(mids[1] - mids[-1]) > 0.12
+
+
+def test_detour_side_is_a_pure_function_of_the_seed():
+    from harness.demos import detour_side
+
+    sides = [detour_side(s) for s in range(200)]
+    assert sides == [detour_side(s) for s in range(200)]
+    assert 70 < sides.count(1) < 130  # both modes, about evenly

@@ -1,0 +1,18 @@
+#!/usr/bin/env bash
+# `make ablation SPEC=benchmarks/ablations/NAME.toml`: the ablation sweep (it reuses, or
+# first runs, the base benchmark's demos and training for its tasks), then its report in
+# results/ablations/NAME. Resumable like the benchmark: rerun to continue.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+SPEC=${1:?usage: scripts/ablation.sh benchmarks/ablations/NAME.toml}
+HARNESS=.venv/bin/harness
+read -r NAME OUT < <(.venv/bin/python -c "import tomllib; s=tomllib.load(open('$SPEC','rb')); print(s['name'], s['out'])")
+REPORT=results/ablations/$NAME
+START=$(date +%s)
+STATUS=0
+$HARNESS sweep "$SPEC" || STATUS=$?
+WALL=$(( $(date +%s) - START ))
+$HARNESS report "$OUT/results.sqlite" --out "$REPORT" --title "Ablation: $NAME" \
+  --command-line "make ablation SPEC=$SPEC" --wall "$((WALL / 60)) min $((WALL % 60)) s"
+echo "[ablation] wrote $REPORT/README.md (sweep wall time ${WALL} s)"
+exit $STATUS

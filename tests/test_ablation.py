@@ -1,0 +1,107 @@
+"""Ablation sweeps end to end at the smoke preset: an inference factor (the same checkpoint
+at two ghost-point counts) and a training factor (a second checkpoint trained with a shorter
+segment), each reported as its own table with every arm paired with the default."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from harness import results as store
+from harness import sweep
+
+ROOT = Path(__file__).resolve().parents[1]
+
+BASE = """name = "base"
+preset = "smoke"
+tasks = ["close_door"]
+methods = ["chained_diffuser", "act3d_planner"]
+train_seeds = [0]
+episodes = 1
+cameras = ["default"]
+demos = 2
+macro_budget = 2
+out = "{out}"
+workers = 1
+steps = {{ act3d_planner = 10, chained_diffuser = 5 }}
+"""
+
+
+def _write(tmp_path, name, text):
+    p = tmp_path / name
+    p.write_text(text)
+    return p
+
+
+def _harness(*args):
+    return subprocess.run([sys.executable, "-m", "harness.cli", *args], cwd=ROOT, capture_output=True, text=True, timeout=1800)
+
+
+@pytest.mark.render
+def test_inference_and_training_ablations_run_and_report(tmp_path):
+    base = _write(tmp_path, "base.toml", BASE.format(out=tmp_path / "base"))
+    ghost = _write(tmp_path, "ghost.toml", f"""name = "ghost"
+base = "{base}"
+tasks = ["close_door"]
+method = "chained_diffuser"
+factor = "ghost.inference_points"
+values = [[64, 32, 32], [256, 128, 128]]
+default = [256, 128, 128]
+episodes = 2
+out = "{tmp_path / 'ghost'}"
+""")
+    out = _harness("sweep", str(ghost), "--json")
+    assert out.returncode == 0, out.stdout[-2000:] + out.stderr[-3000:]
+    rows = store.rows(tmp_path / "ghost" / "results.sqlite")
+    arms = {r["method"] for r in rows}
+    assert arms == {"chained_diffuser ghost.inference_points=[64,32,32]", "chained_diffuser ghost.inference_points=[256,128,128]"}
+    assert len({r["checkpoint_hash"] for r in rows}) == 1  # one checkpoint, two settings
+    assert len(rows) == 4
+    rep = _harness("report", str(tmp_path / "ghost" / "results.sqlite"), "--out", str(tmp_path / "ghost_report"), "--title", "ghost points")
+    assert rep.returncode == 0, rep.stderr[-2000:]
+    text = (tmp_path / "ghost_report" / "README.md").read_text()
+    assert "`ghost.inference_points`" in text and "an inference setting" in text
+    assert "| chained_diffuser ghost.inference_points=[64,32,32] (measured) |" in text
+    assert "Each arm against the default" in text and "reported (RLBench)" not in text
+
+    seglen = _write(tmp_path, "seglen.toml", f"""name = "seglen"
+base = "{base}"
+tasks = ["close_door"]
+method = "chained_diffuser"
+factor = "diffuser.segment_length"
+values = [20, 50]
+default = 50
+episodes = 1
+out = "{tmp_path / 'seglen'}"
+""")
+    out = _harness("sweep", str(seglen), "--json")
+    assert out.returncode == 0, out.stdout[-2000:] + out.stderr[-3000:]
+    rows = store.rows(tmp_path / "seglen" / "results.sqlite")
+    assert len({r["checkpoint_hash"] for r in rows}) == 2  # the default reuses the base's checkpoint
+    trained = tmp_path / "seglen" / "checkpoints" / "close_door" / "chained_diffuser" / "diffuser.segment_length=20" / "seed0"
+    assert json.loads((trained / "config.json").read_text())["config"]["diffuser"]["segment_length"] == 20
+    log = {e["job"]: e for e in map(json.loads, (tmp_path / "seglen" / "sweep.log").read_text().splitlines())}
+    # the base's checkpoints, trained for the first ablation, were found complete, not retrained
+    for job in ("train close_door act3d_planner seed0", "train close_door chained_diffuser seed0"):
+        assert log[job]["ok"] and log[job]["resumed_from"] == log[job]["steps_done"], log[job]
+    assert log["train close_door chained_diffuser diffuser.segment_length=20"]["resumed_from"] == 0
+
+
+def test_ablation_spec_errors_name_the_problem(tmp_path):
+    base = _write(tmp_path, "base.toml", BASE.format(out=tmp_path / "base"))
+    bad = {
+        'factor = "diffuser.no_such_key"\nvalues = [1, 2]\ndefault = 1': "diffuser.no_such_key",
+        'factor = "ghost.inference_points"\nvalues = [[1, 1, 1]]\ndefault = [2, 2, 2]': "not among the values",
+        'factor = "diffuser.segment_length"\nvalues = [0, 50]\ndefault = 50': "segment_length",
+    }
+    for body, message in bad.items():
+        spec = _write(tmp_path, "a.toml", f'name = "a"\nbase = "{base}"\ntasks = ["close_door"]\nmethod = "chained_diffuser"\n'
+                                          f'{body}\nepisodes = 1\nout = "{tmp_path / "a"}"\n')
+        with pytest.raises(ValueError, match=message):
+            sweep.load(spec)
+    spec = _write(tmp_path, "b.toml", f'name = "b"\nbase = "{base}"\ntasks = ["wipe_desk"]\nmethod = "chained_diffuser"\n'
+                                      f'factor = "ghost.inference_points"\nvalues = [[1, 1, 1]]\ndefault = [1, 1, 1]\nepisodes = 1\nout = "x"\n')
+    with pytest.raises(ValueError, match="not in the base spec"):
+        sweep.load(spec)
