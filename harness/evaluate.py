@@ -22,6 +22,7 @@ from scipy.spatial.transform import Rotation, Slerp
 from harness import control
 from harness.keyframes import extract_keyframes
 from harness.segments import SEGMENT_LENGTH, resample_segment
+from tasks.base import success_of
 
 WAYPOINT_HZ = 10.0  # segments are followed at the paper's 10 Hz
 REACH_TOLERANCE = 0.005  # m: after a segment, hold its last pose until the TCP is this close
@@ -222,12 +223,12 @@ class Executor:
             raise EpisodeFailure("timeout", f"control step budget {self.control_budget} exhausted")
         t = time.perf_counter()
         self.gripper = float(target[7])
-        self.env.step(control.ee_action(self.env, target[:7], self.gripper))
+        info = self.env.step(control.ee_action(self.env, target[:7], self.gripper))[4]
         res.control_steps += 1
         q = control._np(self.task.agent.robot.get_qpos())
         if not np.all(np.isfinite(q)):
             raise EpisodeFailure("sim_unstable", f"non-finite robot state after control step {res.control_steps}")
-        if self.task.is_success():
+        if success_of(info):
             res.success_once = True
         res.physics_s += time.perf_counter() - t
         if self.record_every and res.control_steps % self.record_every == 0:

@@ -214,6 +214,17 @@ def plots(pt, out: Path) -> list[str]:
     return written
 
 
+def failures_table(pt, label: str, cameras: bool) -> list[str]:
+    """Failure reasons and seconds per episode of every (task, method or arm[, camera])."""
+    cam = " camera |" if cameras else ""
+    lines = ["## Failures and time per task", "", f"| task | {label} |{cam} failures | s / episode |",
+             "| --- | --- |" + (" --- |" if cameras else "") + " --- | --- |"]
+    for r in pt.iter_rows(named=True):
+        lines.append(f"| {r['task']} | {r['method']} |" + (f" {r['camera']} |" if cameras else "")
+                     + f" {r['failures'] or '-'} | {r['s_per_episode']:.1f} |")
+    return lines + [""]
+
+
 def _provenance(df) -> list[str]:
     commits = sorted(x for x in set(df["commit_id"].drop_nulls().to_list()))
     machines = sorted(x for x in set(df["machine"].drop_nulls().to_list()))
@@ -252,10 +263,7 @@ def build_ablation(df, meta: dict, out: Path, title: str, command: str | None = 
             d, lo, hi = (-r["difference"], -r["diff_hi"], -r["diff_lo"]) if flip else (r["difference"], r["diff_lo"], r["diff_hi"])
             lines.append(f"| {r['task']} | {arm} | {r['n']} | {a_only} | {d_only} | {100 * d:.0f} [{100 * lo:.0f}, {100 * hi:.0f}] | {r['mcnemar_p']:.3f} |")
         lines.append("")
-    lines += ["## Failures and time", "", "| task | arm | failures | s / episode |", "| --- | --- | --- | --- |"]
-    for r in pt.iter_rows(named=True):
-        lines.append(f"| {r['task']} | {r['method']} | {r['failures'] or '-'} | {r['s_per_episode']:.1f} |")
-    lines.append("")
+    lines += failures_table(pt, "arm", cameras=False)
     (out / "README.md").write_text("\n".join(lines))
     return {"out": str(out / "README.md"), "rows": df.height, "tasks": tasks, "methods": meta["arms"], "plots": [],
             "csv": [str(out / "per_task.csv")]}
@@ -328,10 +336,7 @@ def build(results_path: str, out_dir: str, title: str, label: str | None = None,
         for r in multi.sort(["task", "method", "camera"]).iter_rows(named=True):
             lines.append(f"| {r['task']} | {r['method']} | {r['camera']} | {r['n_seeds']} | {100 * r['seed_mean']:.1f}% | {100 * r['seed_std']:.1f} |")
         lines.append("")
-    lines += ["## Failures and time per task", "", "| task | method | camera | failures | s / episode |", "| --- | --- | --- | --- | --- |"]
-    for r in pt.iter_rows(named=True):
-        lines.append(f"| {r['task']} | {r['method']} | {r['camera']} | {r['failures'] or '-'} | {r['s_per_episode']:.1f} |")
-    lines.append("")
+    lines += failures_table(pt, "method", cameras=True)
     pngs = plots(pt, out)
     if pngs:
         lines += ["## Plots", ""] + [f"![{Path(p).stem}]({Path(p).name})" for p in pngs] + [""]

@@ -58,6 +58,23 @@ ALL_METHODS = METHODS + ("expert",)
 CAMERAS = ("default", "perturbed")
 
 
+def _read_spec(path: str | Path, cls) -> dict:
+    """A spec file's TOML, with its keys checked against the fields of `cls`."""
+    try:
+        raw = tomllib.loads(Path(path).read_text())
+    except (OSError, tomllib.TOMLDecodeError) as e:
+        raise ValueError(f"{path}: cannot read the sweep spec ({e})") from e
+    fields = {f.name for f in dataclasses.fields(cls)}
+    unknown = set(raw) - fields
+    if unknown:
+        raise ValueError(f"{path}: unknown keys {sorted(unknown)}; a spec has {sorted(fields)}")
+    required = {f.name for f in dataclasses.fields(cls) if f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING}
+    missing = required - set(raw)
+    if missing:
+        raise ValueError(f"{path}: missing keys {sorted(missing)}")
+    return raw
+
+
 @dataclasses.dataclass
 class Spec:
     name: str
@@ -82,19 +99,7 @@ class Spec:
     def load(path: str | Path) -> "Spec":
         from tasks import registry
 
-        try:
-            raw = tomllib.loads(Path(path).read_text())
-        except (OSError, tomllib.TOMLDecodeError) as e:
-            raise ValueError(f"{path}: cannot read the sweep spec ({e})") from e
-        fields = {f.name for f in dataclasses.fields(Spec)}
-        unknown = set(raw) - fields
-        if unknown:
-            raise ValueError(f"{path}: unknown keys {sorted(unknown)}; a spec has {sorted(fields)}")
-        required = {f.name for f in dataclasses.fields(Spec) if f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING}
-        missing = required - set(raw)
-        if missing:
-            raise ValueError(f"{path}: missing keys {sorted(missing)}")
-        spec = Spec(**raw)
+        spec = Spec(**_read_spec(path, Spec))
         if spec.preset not in PRESETS:
             raise ValueError(f"{path}: preset {spec.preset!r}; presets: {', '.join(PRESETS)}")
         for t in spec.tasks:
@@ -182,16 +187,7 @@ class Ablation:
 
     @staticmethod
     def load(path: str | Path) -> "Ablation":
-        try:
-            raw = tomllib.loads(Path(path).read_text())
-        except (OSError, tomllib.TOMLDecodeError) as e:
-            raise ValueError(f"{path}: cannot read the ablation spec ({e})") from e
-        fields = {f.name for f in dataclasses.fields(Ablation)}
-        unknown, missing = set(raw) - fields, {f.name for f in dataclasses.fields(Ablation) if f.default is dataclasses.MISSING} - set(raw)
-        if unknown or missing:
-            raise ValueError(f"{path}: " + "; ".join(filter(None, [unknown and f"unknown keys {sorted(unknown)}",
-                                                                   missing and f"missing keys {sorted(missing)}"])))
-        ab = Ablation(**raw)
+        ab = Ablation(**_read_spec(path, Ablation))
         base = ab.base_spec()
         if ab.method not in METHODS:
             raise ValueError(f"{path}: method {ab.method!r}; an ablation varies a learned method: {', '.join(METHODS)}")

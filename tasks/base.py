@@ -26,6 +26,13 @@ FLOOR_Z = -0.75  # m, the floor under the table
 PANDA_REST_QPOS = np.array([0.0, np.pi / 8, 0.0, -5 * np.pi / 8, 0.0, 3 * np.pi / 4, np.pi / 4, 0.04, 0.04])
 
 
+def success_of(info: dict) -> bool:
+    """The success flag of an `evaluate()` result, or of the info that `env.step` returns
+    (ManiSkill fills it from `evaluate()` after the step: reading it there saves a second
+    evaluation per control step)."""
+    return bool(np.asarray(info["success"]).reshape(-1)[0])
+
+
 class RigTask(BaseEnv):
     """Base of all tasks. A task sets the class attributes below and implements
     `_load_scene`, `_initialize_episode` (drawing from `self.rng`), `evaluate` (exact
@@ -103,7 +110,7 @@ class RigTask(BaseEnv):
         return control.tcp_pose(self)
 
     def is_success(self) -> bool:
-        return bool(np.asarray(self.evaluate()["success"]).reshape(-1)[0])
+        return success_of(self.evaluate())
 
     def failure_detail(self) -> str:
         """Why the success test does not hold right now (for failure reports)."""

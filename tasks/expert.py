@@ -23,6 +23,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation, Slerp
 
 from harness import control
+from tasks.base import success_of
 
 LINEAR_SPEED = 0.20  # m/s, Cartesian moves
 CONTACT_SPEED = 0.08  # m/s, moves in contact (pushes, pulls, wipes)
@@ -200,12 +201,12 @@ class ExpertRunner:
         if self.steps >= self.max_steps:
             raise ExpertFailure("timeout", f"control step budget {self.max_steps} exhausted")
         action = control.ee_action(self.env, target_pose, self.target_gripper)
-        self.env.step(action)
+        info = self.env.step(action)[4]
         self.steps += 1
         state = control._np(self.task.agent.robot.get_qpos())
         if not np.all(np.isfinite(state)):
             raise ExpertFailure("sim_unstable", "non-finite robot state")
-        if self.task.is_success():
+        if success_of(info):
             self.success_once = True
         self._log_state(np.concatenate([target_pose, [self.target_gripper]]))
         if self.on_step is not None:
