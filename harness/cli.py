@@ -93,7 +93,9 @@ def build_parser() -> argparse.ArgumentParser:
     _add_json(p)
     p = sub.add_parser("sweep", help="a resumable grid of demo, training and evaluation jobs (TOML spec)")
     p.add_argument("spec")
-    p.add_argument("--backend", default="local", choices=["local", "ray"])
+    p.add_argument("--backend", default="local", choices=["local", "ray"],
+                   help="local: a process pool (the spec's workers); ray: Ray tasks (a local Ray instance, or --address)")
+    p.add_argument("--address", default=None, help="with --backend ray: a running Ray cluster (e.g. auto or HOST:6379)")
     p.add_argument("--workers", type=int, default=None, help="override the spec's workers")
     p.add_argument("--tasks", nargs="+", default=None, help="override the spec's tasks")
     _add_json(p)

@@ -132,3 +132,15 @@ def merge(out: str | Path, shards: list[str | Path]) -> int:
             append(out, row)
             n += 1
     return n
+
+
+def merge_new(out: str | Path, shard: str | Path) -> int:
+    """Copy the shard's rows whose key `out` does not hold yet (a resumed Ray sweep merges
+    a shard again); returns how many were copied."""
+    have = done_keys(out)
+    n = 0
+    for row in rows(shard):
+        if tuple(row[k] for k in KEY) not in have:
+            append(out, row)
+            n += 1
+    return n

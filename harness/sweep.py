@@ -1,5 +1,6 @@
-"""`harness sweep SPEC`: a grid of demo, training and evaluation jobs (tasks x methods x
-training seeds x camera settings) run in a local process pool.
+"""`harness sweep SPEC [--backend local|ray]`: a grid of demo, training and evaluation jobs
+(tasks x methods x training seeds x camera settings) run in a local process pool or as Ray
+tasks (RayJobs: a local Ray instance, or a cluster whose nodes share the out folder).
 
 Resumable by construction: every job is idempotent. Demo recording skips complete files,
 training resumes from its last checkpoint (and returns at once when it has all its steps),
@@ -294,7 +295,9 @@ def run_job(job: Job) -> dict:
             policy.method = a["arm"]  # an ablation arm: its own label in the results store
         camera = "perturbed" if a["camera_perturb"] else "default"
         keys = eval_cli.episode_keys(a["task"], a["episodes"], a["seed_start"])
-        todo = eval_cli.pending_keys(a["results"], a["task"], a["method"], policy.checkpoint_hash, camera, keys)
+        todo = eval_cli.pending_keys(a["results"], a["task"], policy.method, policy.checkpoint_hash, camera, keys)
+        if a.get("also_done"):  # a Ray shard: episodes already in the sweep's own store are done too
+            todo = eval_cli.pending_keys(a["also_done"], a["task"], policy.method, policy.checkpoint_hash, camera, todo)
         if todo:
             eval_cli.run_keys(a["task"], policy, a["checkpoint"], todo, a["camera_perturb"], a["results"], None,
                               macro_budget=a.get("macro_budget"))
@@ -312,8 +315,85 @@ def _worker(job: Job):
         return job.name, False, {"error": f"{type(e).__name__}: {e}", "trace": traceback.format_exc(limit=4)[-1500:]}
 
 
-def run(spec: Spec | Ablation, progress: bool = True, log=None) -> dict:
-    """Run every job whose dependencies succeeded, `spec.workers` at a time."""
+def _ray_worker(job: Job, cwd: str):
+    os.chdir(cwd)  # the same path on every node: the shared out folder's parent
+    return _worker(job)
+
+
+class PoolJobs:
+    """Jobs in a local process pool, one fresh process per job."""
+
+    def __init__(self, workers: int):
+        self.slots = workers
+        self.pool = mp.get_context("spawn").Pool(workers, maxtasksperchild=1)
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.pool.terminate()
+
+    def submit(self, job: Job):
+        return self.pool.apply_async(_worker, (job,))
+
+    def finished(self, running: dict) -> list[tuple[str, bool, dict]]:
+        return [r.get() for name, r in list(running.items()) if r.ready()]
+
+
+class RayJobs:
+    """The same jobs as Ray tasks (one CPU each, a fresh worker process per job), on a local
+    Ray instance with `spec.workers` CPUs or on the cluster at `address`. Every node must see
+    the sweep's out folder (demos and checkpoints are passed by path, e.g. over NFS).
+    Evaluation jobs write their own shard store (out/shards/), which the driver merges into
+    out/results.sqlite when the job ends: one writer for the shared SQLite file."""
+
+    def __init__(self, spec, address: str | None):
+        import ray
+
+        self.ray = ray
+        self.results = Path(spec.out) / "results.sqlite"
+        self.shards = Path(spec.out) / "shards"
+        self.shards.mkdir(parents=True, exist_ok=True)
+        if address:
+            ray.init(address=address, include_dashboard=False, log_to_driver=False)
+        else:
+            ray.init(num_cpus=spec.workers, include_dashboard=False, log_to_driver=False)
+        self.slots = max(1, int(ray.cluster_resources().get("CPU", spec.workers)))
+        self.remote = ray.remote(num_cpus=1, max_calls=1, max_retries=0)(_ray_worker)
+        self.cwd = os.getcwd()  # job paths are relative to the driver's folder
+        self.shard_of = {}
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.ray.shutdown()
+
+    def submit(self, job: Job):
+        if job.kind == "eval":
+            shard = self.shards / (job.name.replace(" ", "__").replace("/", "_") + ".sqlite")
+            self.shard_of[job.name] = shard
+            job = dataclasses.replace(job, args={**job.args, "results": str(shard), "also_done": str(self.results)})
+        return self.remote.remote(job, self.cwd)
+
+    def finished(self, running: dict) -> list[tuple[str, bool, dict]]:
+        from harness import results as store
+
+        refs = {ref: name for name, ref in running.items()}
+        done, _ = self.ray.wait(list(refs), num_returns=len(refs), timeout=0)
+        out = []
+        for ref in done:
+            name, ok, info = self.ray.get(ref)
+            shard = self.shard_of.get(name)
+            if shard is not None and shard.exists():
+                info["merged"] = store.merge_new(self.results, shard)
+            out.append((name, ok, info))
+        return out
+
+
+def run(spec: Spec | Ablation, progress: bool = True, log=None, backend: str = "local", address: str | None = None) -> dict:
+    """Run every job whose dependencies succeeded, `spec.workers` at a time (locally) or
+    as many as the Ray cluster has CPUs."""
     from tqdm import tqdm
 
     jobs = plan_ablation(spec) if isinstance(spec, Ablation) else plan(spec)
@@ -348,7 +428,8 @@ def run(spec: Spec | Ablation, progress: bool = True, log=None) -> dict:
     # one libtorch/OpenMP thread pool per worker, not one per core per worker: oversubscribed
     # pools spin against each other (training ran several times slower on 2 cores)
     os.environ.setdefault("OMP_NUM_THREADS", str(max(1, (os.cpu_count() or 1) // spec.workers)))
-    with mp.get_context("spawn").Pool(spec.workers, maxtasksperchild=1) as pool:
+    jobs_runner = RayJobs(spec, address) if backend == "ray" else PoolJobs(spec.workers)
+    with jobs_runner:
         while len(state) < len(jobs):
             for j in jobs:
                 if j.name in state or j.name in running:
@@ -360,13 +441,11 @@ def run(spec: Spec | Ablation, progress: bool = True, log=None) -> dict:
                     with open(log_path, "a") as f:
                         f.write(json.dumps({"job": j.name, "ok": False, "skipped": "a job it needs failed"}) + "\n")
                     continue
-                if all(d == "ok" for d in deps) and len(running) < spec.workers:
-                    running[j.name] = pool.apply_async(_worker, (j,))
-            for name, r in list(running.items()):
-                if r.ready():
-                    del running[name]
-                    _, ok, info = r.get()
-                    note(name, ok, info)
+                if all(d == "ok" for d in deps) and len(running) < jobs_runner.slots:
+                    running[j.name] = jobs_runner.submit(j)
+            for name, ok, info in jobs_runner.finished(running):
+                del running[name]
+                note(name, ok, info)
             time.sleep(0.2)
     bar.close()
     failed = sorted(n for n, s in state.items() if s != "ok")
@@ -385,8 +464,11 @@ def load(path: str | Path) -> Spec | Ablation:
 
 def main(args) -> int:
     if args.backend == "ray":
-        print("error: the Ray backend is not built yet; run with --backend local (the default)", file=sys.stderr)
-        return 2
+        try:
+            import ray  # noqa: F401
+        except ImportError:
+            print("error: --backend ray needs the ray package (make setup installs it)", file=sys.stderr)
+            return 2
     try:
         spec = load(args.spec)
     except ValueError as e:
@@ -396,7 +478,7 @@ def main(args) -> int:
         spec.workers = args.workers
     if args.tasks:
         spec.tasks = args.tasks
-    summary = run(spec, progress=not args.json)
+    summary = run(spec, progress=not args.json, backend=args.backend, address=args.address)
     if args.json:
         print(json.dumps(summary))
     else:

@@ -8,11 +8,14 @@ import sqlite3
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
 
 from harness import results as store
+
+ROOT = Path(__file__).resolve().parents[1]
 from harness.evaluate import EpisodeKey, Executor, ExpertPolicy, MacroAction
 
 HARNESS = [sys.executable, "-m", "harness.cli"]
@@ -167,3 +170,23 @@ def test_sweep_killed_with_kill_9_and_resumed_ends_with_the_rows_of_an_uninterru
     assert r.returncode == 0, r.stderr[-3000:]
     assert resumed == outcome(tmp_path / "b" / "results.sqlite")
     assert len(resumed) == 6
+
+
+def test_ray_backend_runs_the_same_jobs_and_merges_shards(tmp_path):
+    """--backend ray: the expert's evaluation as a Ray task on a local Ray instance writes
+    its shard, the driver merges it into the sweep's store, and a rerun runs nothing."""
+    spec = tmp_path / "ray.toml"
+    out = tmp_path / "out"
+    spec.write_text(f'name = "ray"\npreset = "smoke"\ntasks = ["close_door"]\nmethods = ["expert"]\ntrain_seeds = [0]\n'
+                    f'episodes = 2\ncameras = ["default"]\ndemos = 0\nout = "{out}"\nworkers = 2\n')
+    for run in range(2):
+        r = subprocess.run([sys.executable, "-m", "harness.cli", "sweep", str(spec), "--backend", "ray", "--json"],
+                           cwd=ROOT, capture_output=True, text=True, timeout=900)
+        assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-3000:]
+        summary = json.loads(r.stdout.strip().splitlines()[-1])
+        assert summary["ok"] == summary["jobs"] == 1
+        rows = store.rows(out / "results.sqlite")
+        assert len(rows) == 2 and all(row["method"] == "expert" for row in rows)
+        log = [json.loads(line) for line in (out / "sweep.log").read_text().splitlines()]
+        assert log[-1]["episodes_run"] == (2 if run == 0 else 0), log[-1]
+    assert list((out / "shards").glob("*.sqlite"))
