@@ -227,7 +227,8 @@ def plan_ablation(ab: Ablation) -> list[Job]:
     once), the arms' own training jobs, and one evaluation job per (task, arm)."""
     base = ab.base_spec()
     base.tasks = list(ab.tasks)
-    base.methods = [m for m in base.methods if m in (ab.method, "act3d_planner")]
+    uses_head = ab.method in ("chained_diffuser", "act3d_regression")  # trained from the keypose head
+    base.methods = [m for m in base.methods if m == ab.method or (uses_head and m == "act3d_planner")]
     base.train_seeds = [ab.train_seed]
     jobs = [j for j in plan(base) if j.kind != "eval"]
     seed = ab.train_seed
