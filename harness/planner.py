@@ -107,18 +107,36 @@ def _prepare(planner, task, ignore=()):
     return root
 
 
+def _in_base(root, pose_world):
+    """A world TCP pose as the planner's base-frame vector (xyz + wxyz)."""
+    import numpy as np
+    import sapien
+
+    p = root.inv() * sapien.Pose(p=pose_world[:3], q=pose_world[3:])
+    return np.concatenate([p.p, p.q])
+
+
+def _collides(planner, joint_path) -> bool:
+    """Whether any arm configuration of the path is in collision."""
+    import numpy as np
+
+    for q in joint_path:
+        planner.planning_world.set_qpos_all(np.asarray(q, dtype=np.float64))
+        if planner.planning_world.collide_full():
+            return True
+    return False
+
+
 def _ranked_solutions(planner, root, pose_world, qpos):
     """IK solutions for a TCP pose in the world (many restarts, 2 mm tolerance: the
     controller closes the rest), best first: the nearest to `qpos` among those with room to
     move (a far one swings the wrist through turns that fling a held object); with no such
     solution, the most room. Raises ExpertFailure('ik_failed')."""
     import numpy as np
-    import sapien
 
     from tasks.expert import ExpertFailure
 
-    goal_base = root.inv() * sapien.Pose(p=pose_world[:3], q=pose_world[3:])
-    status, solutions = solve_ik(planner, np.concatenate([goal_base.p, goal_base.q]), qpos, n_starts=40, threshold=2e-3)
+    status, solutions = solve_ik(planner, _in_base(root, pose_world), qpos, n_starts=40, threshold=2e-3)
     if not solutions:
         raise ExpertFailure("ik_failed", f"no joint solution for {np.round(pose_world, 3).tolist()}: {status}")
     arm = len(planner.move_group_joint_indices)
@@ -154,14 +172,11 @@ def plan_to_pose(planner, task, qpos, goal_world, dt: float, ignore=()):
     """A collision-aware joint path from `qpos` to the TCP pose `goal_world`, returned as
     TCP poses in the world (one per control step). Raises ExpertFailure('planner_failed')."""
     import numpy as np
-    import sapien
 
     from tasks.expert import ExpertFailure
 
     root = _prepare(planner, task, ignore)
     solutions = _ranked_solutions(planner, root, goal_world, qpos)
-    goal_base = root.inv() * sapien.Pose(p=goal_world[:3], q=goal_world[3:])
-    goal_vec = np.concatenate([goal_base.p, goal_base.q])
     # the straight joint-space line to the best solution when that is collision-free, else
     # RRTConnect in joint space, else a screw motion
     with stdout_to_stderr():
@@ -173,7 +188,7 @@ def plan_to_pose(planner, task, qpos, goal_world, dt: float, ignore=()):
         if result["status"] != "Success" and len(solutions) > 1:
             result = planner.plan_qpos_to_qpos(solutions[1:5], qpos, time_step=dt, planning_time=2.0)
         if result["status"] != "Success":
-            result = planner.plan_screw(goal_vec, qpos, time_step=dt)
+            result = planner.plan_screw(_in_base(root, goal_world), qpos, time_step=dt)
         if result["status"] != "Success":
             raise ExpertFailure("planner_failed", f"no plan to {np.round(goal_world, 3).tolist()}: {result['status']}")
     return _tcp_poses(planner, root, qpos, result["position"], goal_world)
@@ -199,10 +214,8 @@ def plan_via_pose(planner, task, qpos, via_world, goal_world, dt: float, ignore=
     with stdout_to_stderr():
         _, position, _, _, _ = planner.TOPP(knots, dt)
     # the spline bends away from the two joint-space lines: check what will be executed
-    for q in position:
-        planner.planning_world.set_qpos_all(np.asarray(q, dtype=np.float64))
-        if planner.planning_world.collide_full():
-            raise ExpertFailure("planner_failed", f"the detour through {np.round(via_world[:3], 3).tolist()} is blocked")
+    if _collides(planner, position):
+        raise ExpertFailure("planner_failed", f"the detour through {np.round(via_world[:3], 3).tolist()} is blocked")
     return _tcp_poses(planner, root, qpos, position, goal_world)
 
 
@@ -259,10 +272,8 @@ def straight_joint_plan(planner, qpos, goal_qpos, dt: float) -> dict:
     q0 = np.asarray(qpos, dtype=np.float64)[arm]
     q1 = np.asarray(goal_qpos, dtype=np.float64)[arm]
     checks = max(2, int(np.ceil(np.max(np.abs(q1 - q0)) / STRAIGHT_PATH_CHECK_RAD)) + 1)
-    for t in np.linspace(0.0, 1.0, checks)[1:]:
-        planner.planning_world.set_qpos_all(q0 + t * (q1 - q0))
-        if planner.planning_world.collide_full():
-            return {"status": "blocked"}
+    if _collides(planner, q0 + np.linspace(0.0, 1.0, checks)[1:, None] * (q1 - q0)):
+        return {"status": "blocked"}
     path = q0 + np.linspace(0.0, 1.0, 8)[:, None] * (q1 - q0)
     _, position, _, _, duration = planner.TOPP(path, dt)
     return {"status": "Success", "position": position, "duration": duration}

@@ -280,11 +280,10 @@ def build(results_path: str, out_dir: str, title: str, label: str | None = None,
     if df.height == 0:
         raise ValueError(f"{results_path}: no episodes stored; run harness eval or harness sweep first")
     out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
     meta_path = Path(results_path).with_name("ablation.json")
     if meta_path.exists():
-        out.mkdir(parents=True, exist_ok=True)
         return build_ablation(df, json.loads(meta_path.read_text()), out, title, command, wall)
-    out.mkdir(parents=True, exist_ok=True)
     pt = per_task(df)
     pr = paired(df)
     spread = seed_spread(df)

@@ -59,12 +59,16 @@ ALL_METHODS = METHODS + ("expert",)
 CAMERAS = ("default", "perturbed")
 
 
-def _read_spec(path: str | Path, cls) -> dict:
-    """A spec file's TOML, with its keys checked against the fields of `cls`."""
+def _read_toml(path: str | Path) -> dict:
     try:
-        raw = tomllib.loads(Path(path).read_text())
+        return tomllib.loads(Path(path).read_text())
     except (OSError, tomllib.TOMLDecodeError) as e:
         raise ValueError(f"{path}: cannot read the sweep spec ({e})") from e
+
+
+def _read_spec(path: str | Path, cls) -> dict:
+    """A spec file's TOML, with its keys checked against the fields of `cls`."""
+    raw = _read_toml(path)
     fields = {f.name for f in dataclasses.fields(cls)}
     unknown = set(raw) - fields
     if unknown:
@@ -125,6 +129,17 @@ class Job:
     after: list[str]
 
 
+HEAD_METHODS = ("chained_diffuser", "act3d_regression")  # trained from the act3d_planner keypose head
+
+
+def checkpoint_dir(out: str | Path, task: str, method: str, seed: int) -> str:
+    return str(Path(out) / "checkpoints" / task / method / f"seed{seed}")
+
+
+def train_job_name(task: str, method: str, seed: int) -> str:
+    return f"train {task} {method} seed{seed}"
+
+
 def plan(spec: Spec) -> list[Job]:
     out = Path(spec.out)
     jobs = []
@@ -135,30 +150,30 @@ def plan(spec: Spec) -> list[Job]:
             jobs.append(Job("demos", f"demos {task}", {"task": task, "episodes": spec.demos, "out": demos}, []))
         for seed in spec.train_seeds:
             for method in learned:
-                ckpt = str(out / "checkpoints" / task / method / f"seed{seed}")
                 after = [f"demos {task}"]
                 init_from = None
-                if method in ("chained_diffuser", "act3d_regression") and "act3d_planner" in learned:
+                if method in HEAD_METHODS and "act3d_planner" in learned:
                     # reuse the trained keypose head instead of retraining it
-                    init_from = str(out / "checkpoints" / task / "act3d_planner" / f"seed{seed}")
-                    after.append(f"train {task} act3d_planner seed{seed}")
-                jobs.append(Job("train", f"train {task} {method} seed{seed}",
+                    init_from = checkpoint_dir(out, task, "act3d_planner", seed)
+                    after.append(train_job_name(task, "act3d_planner", seed))
+                jobs.append(Job("train", train_job_name(task, method, seed),
                                 {"task": task, "method": method, "preset": spec.preset, "seed": seed, "demos": demos,
-                                 "out": ckpt, "steps": spec.steps.get(method), "init_from": init_from}, after))
+                                 "out": checkpoint_dir(out, task, method, seed), "steps": spec.steps.get(method),
+                                 "init_from": init_from}, after))
         from tasks import registry
 
         cameras = [c for c in spec.cameras if c == "default" or registry.task_class(task).GROUP in spec.perturb_groups]
         for method in spec.methods:
             seeds = [None] if method == "expert" else spec.train_seeds
             for seed in seeds:
-                ckpt = None if method == "expert" else str(out / "checkpoints" / task / method / f"seed{seed}")
+                ckpt = None if method == "expert" else checkpoint_dir(out, task, method, seed)
                 for camera in cameras:
                     tag = "" if seed is None else f" seed{seed}"
                     jobs.append(Job("eval", f"eval {task} {method}{tag} {camera}",
                                     {"task": task, "method": method, "checkpoint": ckpt, "episodes": spec.episodes,
                                      "camera_perturb": camera == "perturbed", "results": str(out / "results.sqlite"),
                                      "seed_start": spec.seed_start, "macro_budget": spec.macro_budget},
-                                    [] if seed is None else [f"train {task} {method} seed{seed}"]))
+                                    [] if seed is None else [train_job_name(task, method, seed)]))
     return jobs
 
 
@@ -227,15 +242,14 @@ def plan_ablation(ab: Ablation) -> list[Job]:
     once), the arms' own training jobs, and one evaluation job per (task, arm)."""
     base = ab.base_spec()
     base.tasks = list(ab.tasks)
-    uses_head = ab.method in ("chained_diffuser", "act3d_regression")  # trained from the keypose head
+    uses_head = ab.method in HEAD_METHODS and "act3d_planner" in base.methods
     base.methods = [m for m in base.methods if m == ab.method or (uses_head and m == "act3d_planner")]
     base.train_seeds = [ab.train_seed]
     jobs = [j for j in plan(base) if j.kind != "eval"]
     seed = ab.train_seed
     for task in ab.tasks:
-        base_ckpt = str(Path(base.out) / "checkpoints" / task / ab.method / f"seed{seed}")
         for value, arm in zip(ab.values, ab.arms()):
-            ghost_points, ckpt, after = None, base_ckpt, f"train {task} {ab.method} seed{seed}"
+            ghost_points, ckpt, after = None, checkpoint_dir(base.out, task, ab.method, seed), train_job_name(task, ab.method, seed)
             if ab.factor in INFERENCE_FACTORS:
                 ghost_points = value
             elif value != ab.default:
@@ -243,9 +257,9 @@ def plan_ablation(ab: Ablation) -> list[Job]:
                 ckpt = str(Path(ab.out) / "checkpoints" / task / ab.method / f"{ab.factor}={tag}" / f"seed{seed}")
                 init_from = None
                 deps = [f"demos {task}"]
-                if ab.method in ("chained_diffuser", "act3d_regression") and "act3d_planner" in base.methods:
-                    init_from = str(Path(base.out) / "checkpoints" / task / "act3d_planner" / f"seed{seed}")
-                    deps.append(f"train {task} act3d_planner seed{seed}")
+                if uses_head:
+                    init_from = checkpoint_dir(base.out, task, "act3d_planner", seed)
+                    deps.append(train_job_name(task, "act3d_planner", seed))
                 after = f"train {task} {arm}"
                 jobs.append(Job("train", after, {"task": task, "method": ab.method, "preset": base.preset, "seed": seed,
                                                  "demos": str(Path(base.out) / "demos" / task), "out": ckpt,
@@ -456,11 +470,7 @@ def run(spec: Spec | Ablation, progress: bool = True, log=None, backend: str = "
 
 def load(path: str | Path) -> Spec | Ablation:
     """A benchmark spec, or an ablation spec (one with a `factor`)."""
-    try:
-        raw = tomllib.loads(Path(path).read_text())
-    except (OSError, tomllib.TOMLDecodeError) as e:
-        raise ValueError(f"{path}: cannot read the sweep spec ({e})") from e
-    return Ablation.load(path) if "factor" in raw else Spec.load(path)
+    return Ablation.load(path) if "factor" in _read_toml(path) else Spec.load(path)
 
 
 def main(args) -> int:

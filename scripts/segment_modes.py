@@ -19,10 +19,11 @@ import numpy as np
 
 
 def bow(segment: np.ndarray) -> float:
+    from tasks.expert import detour_axis
+
     xyz = np.asarray(segment)[:, :3]
     move = xyz[-1] - xyz[0]
-    up = np.array([0.0, 0.0, 1.0]) * (move @ move) - move * move[2]
-    up /= np.linalg.norm(up)
+    up = detour_axis(move)
     chord = move / np.linalg.norm(move)
     rel = xyz - xyz[0]
     perp = rel - np.outer(rel @ chord, chord)

@@ -35,6 +35,15 @@ GRIP_STEPS = 10  # control steps to open or close the gripper
 DETOUR_MIN_MOVE = 0.15  # m: shorter free moves are never detoured (ExpertRunner's `detour`)
 
 
+def detour_axis(move: np.ndarray) -> np.ndarray:
+    """The unit vector a detour bows along: perpendicular to the move in the vertical plane
+    through it, pointing up (+1 detours go over the straight line, -1 under it); a vertical
+    move bows along world x."""
+    move = np.asarray(move, dtype=float)
+    up = np.array([0.0, 0.0, 1.0]) * (move @ move) - move * move[2]
+    return up / np.linalg.norm(up) if np.linalg.norm(up) > 1e-6 * (move @ move) else np.array([1.0, 0.0, 0.0])
+
+
 class ExpertFailure(Exception):
     """The expert could not carry out its plan; `reason` is a failure reason."""
 
@@ -251,12 +260,8 @@ class ExpertRunner:
         move = np.asarray(goal[:3]) - start[:3]
         if self.detour <= 0 or np.linalg.norm(move) < DETOUR_MIN_MOVE:
             return None
-        # perpendicular to the move in the vertical plane through it, pointing up (+1: over
-        # the straight line, -1: under it); a vertical move bows along world x
-        up = np.array([0.0, 0.0, 1.0]) * (move @ move) - move * move[2]
-        side = up / np.linalg.norm(up) if np.linalg.norm(up) > 1e-6 * (move @ move) else np.array([1.0, 0.0, 0.0])
         halfway = Slerp([0.0, 1.0], Rotation.concatenate([rot(start), rot(goal)]))(0.5)
-        return with_rotation(start[:3] + move / 2 + self.detour_sign * self.detour * side, halfway)
+        return with_rotation(start[:3] + move / 2 + self.detour_sign * self.detour * detour_axis(move), halfway)
 
     def run_segment(self, seg):
         if isinstance(seg, Grip):
