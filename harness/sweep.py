@@ -47,6 +47,7 @@ import dataclasses
 import json
 import multiprocessing as mp
 import os
+import statistics
 import sys
 import time
 import tomllib
@@ -273,6 +274,94 @@ def plan_ablation(ab: Ablation) -> list[Job]:
     return jobs
 
 
+def cost_class(job: Job) -> tuple:
+    """Jobs whose durations are alike: demos; training of one method; evaluation of one
+    method under one camera setting."""
+    if job.kind == "demos":
+        return ("demos",)
+    if job.kind == "train":
+        return ("train", job.args["method"])
+    return ("eval", job.args.get("arm") or job.args["method"], bool(job.args["camera_perturb"]))
+
+
+def full_job_seconds(job: Job, info: dict) -> float | None:
+    """What `job` would take from scratch, from one finished run of it (`info` as in
+    sweep.log), or None when that run did no work (everything was already done) or
+    failed."""
+    s = info.get("seconds")
+    if s is None or "error" in info:
+        return None
+    if job.kind == "train":
+        new = info["steps_done"] - info["resumed_from"]
+        return s * info["steps_done"] / new if new > 0 else None
+    if job.kind == "eval":
+        run_ = info["episodes_run"]
+        return s * (run_ + info["already_stored"]) / run_ if run_ > 0 else None
+    new = info.get("newly_recorded", 0)
+    return s * info["recorded"] / new if new > 0 else None
+
+
+class TimeLeft:
+    """Time left in a sweep, right after a restart too: each job not yet finished is costed
+    at the median from-scratch time of its cost class over this sweep's log (earlier runs
+    included), and a job an earlier run finished at the median time of such no-op reruns;
+    the sum is shared over the workers. Medians, so that a job that spanned a paused or
+    contended stretch does not set the estimate."""
+
+    NOOP_SECONDS = 5.0  # a rerun that finds a job done (load, check, return), until one is measured
+
+    def __init__(self, log_path: str | Path, jobs: list[Job]):
+        self.by_name = {j.name: j for j in jobs}
+        self.samples: dict[tuple, list[float]] = {}
+        self.noop: list[float] = []
+        self.done_before: set[str] = set()
+        self.t_start: dict[str, float] = {}
+        if Path(log_path).exists():
+            for line in Path(log_path).read_text().splitlines():
+                try:
+                    entry = json.loads(line)
+                except json.JSONDecodeError:
+                    continue  # a line cut by a kill
+                if entry.get("ok") and entry.get("job") in self.by_name:
+                    self.done_before.add(entry["job"])
+                    self.finished(entry["job"], entry)
+
+    def started(self, name: str) -> None:
+        self.t_start[name] = time.perf_counter()
+
+    def finished(self, name: str, info: dict) -> None:
+        job = self.by_name[name]
+        if job.kind == "demos" and "newly_recorded" not in info:
+            return  # a log line from before demos said what they recorded: neither kind of sample
+        full = full_job_seconds(job, info)
+        if full is not None:
+            self.samples.setdefault(cost_class(job), []).append(full)
+        elif "seconds" in info and "error" not in info:
+            self.noop.append(info["seconds"])
+
+    def seconds_left(self, remaining: list[Job], running: dict, slots: int) -> float | None:
+        """Estimated seconds until the `remaining` jobs (the running ones among them) are
+        done, or None while no job's time has been measured."""
+        if not self.samples:
+            return None
+        median = statistics.median
+        by_kind: dict[str, list[float]] = {}
+        for cls, xs in self.samples.items():
+            by_kind.setdefault(cls[0], []).extend(xs)
+        overall = median([x for xs in self.samples.values() for x in xs])
+        noop = median(self.noop) if self.noop else self.NOOP_SECONDS
+        total = 0.0
+        for j in remaining:
+            if j.name in self.done_before:
+                cost = noop
+            else:
+                xs = self.samples.get(cost_class(j)) or by_kind.get(j.kind)
+                cost = median(xs) if xs else overall
+            if j.name in running and j.name in self.t_start:
+                cost = max(0.0, cost - (time.perf_counter() - self.t_start[j.name]))
+            total += cost
+        return total / max(1, slots)
+
 def run_job(job: Job) -> dict:
     """Run one job in this process; returns what it did. Idempotent."""
     t0 = time.perf_counter()
@@ -285,7 +374,8 @@ def run_job(job: Job) -> dict:
         recorded = len(list(Path(a["out"]).glob("*.mcap")))
         if recorded == 0:
             raise RuntimeError(f"no demo of {a['task']} was recorded ({len(failed)} expert failures)")
-        info = {"recorded": recorded, "expert_failures": len(failed)}
+        info = {"recorded": recorded, "newly_recorded": sum(o.status == "recorded" for o in outcomes),
+                "expert_failures": len(failed)}
     elif job.kind == "train":
         import chained_policy as cp
 
@@ -422,6 +512,7 @@ def run(spec: Spec | Ablation, progress: bool = True, log=None, backend: str = "
             "default_arm": arm_label(spec.method, spec.factor, spec.default), "camera": spec.camera,
             "kind": "inference" if spec.factor in INFERENCE_FACTORS else "training"}, indent=1))
     log_path = Path(spec.out) / "sweep.log"
+    clock = TimeLeft(log_path, jobs)
     state = {}  # name -> "ok" | "failed" | "skipped"
     running = {}
     bar = tqdm(total=len(jobs), desc=f"sweep {spec.name}", unit="job", disable=not progress, file=sys.stderr)
@@ -435,10 +526,10 @@ def run(spec: Spec | Ablation, progress: bool = True, log=None, backend: str = "
         if log is not None:
             log(line)
         bar.update(1)
-        done = len(state)
-        elapsed = time.perf_counter() - t0
-        eta = elapsed / done * (len(jobs) - done) if done else 0
-        bar.set_postfix_str(f"running: {', '.join(running) or '-'}; ~{eta / 60:.0f} min left", refresh=True)
+        clock.finished(name, info)
+        left = clock.seconds_left([j for j in jobs if j.name not in state], running, jobs_runner.slots)
+        bar.set_postfix_str(f"running: {', '.join(running) or '-'}; "
+                            + ("time left: estimating" if left is None else f"~{left / 60:.0f} min left"), refresh=True)
 
     # one libtorch/OpenMP thread pool per worker, not one per core per worker: oversubscribed
     # pools spin against each other (training ran several times slower on 2 cores)
@@ -458,6 +549,7 @@ def run(spec: Spec | Ablation, progress: bool = True, log=None, backend: str = "
                     continue
                 if all(d == "ok" for d in deps) and len(running) < jobs_runner.slots:
                     running[j.name] = jobs_runner.submit(j)
+                    clock.started(j.name)
             for name, ok, info in jobs_runner.finished(running):
                 del running[name]
                 note(name, ok, info)

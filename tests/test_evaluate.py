@@ -190,3 +190,40 @@ def test_ray_backend_runs_the_same_jobs_and_merges_shards(tmp_path):
         log = [json.loads(line) for line in (out / "sweep.log").read_text().splitlines()]
         assert log[-1]["episodes_run"] == (2 if run == 0 else 0), log[-1]
     assert list((out / "shards").glob("*.sqlite"))
+
+
+def test_time_left_after_a_restart_counts_finished_jobs_as_reruns_and_the_rest_at_measured_times(tmp_path):
+    """The progress display's estimate: a sweep restarted after kill -9 must not read the
+    quick reruns of finished jobs as the pace of the whole sweep."""
+    from harness import sweep
+
+    spec = tmp_path / "s.toml"
+    spec.write_text(f'name = "eta"\npreset = "smoke"\ntasks = ["close_door", "open_box"]\n'
+                    f'methods = ["openloop_diffusion", "expert"]\ntrain_seeds = [0]\nepisodes = 4\n'
+                    f'cameras = ["default"]\ndemos = 2\nout = "{tmp_path / "out"}"\nworkers = 2\n')
+    jobs = sweep.plan(sweep.Spec.load(spec))
+    names = [j.name for j in jobs]
+    assert names == ["demos close_door", "train close_door openloop_diffusion seed0", "eval close_door openloop_diffusion seed0 default",
+                     "eval close_door expert default", "demos open_box", "train open_box openloop_diffusion seed0",
+                     "eval open_box openloop_diffusion seed0 default", "eval open_box expert default"]
+    log = tmp_path / "out" / "sweep.log"
+    log.parent.mkdir()
+    lines = [  # the first run: close_door done, a paused stretch inflated one eval, then killed
+        {"job": names[0], "ok": True, "recorded": 2, "newly_recorded": 2, "expert_failures": 0, "seconds": 40.0},
+        {"job": names[1], "ok": True, "steps_done": 10, "resumed_from": 0, "seconds": 100.0},
+        {"job": names[2], "ok": True, "episodes_run": 4, "already_stored": 0, "seconds": 80.0},
+        {"job": names[3], "ok": True, "episodes_run": 2, "already_stored": 2, "seconds": 10.0},  # resumed: 20 s from scratch
+        {"job": names[4], "ok": False, "error": "RuntimeError: boom"},
+    ]
+    log.write_text("\n".join(json.dumps(x) for x in lines) + '\n{"job": "eval open_b')  # a line cut by the kill
+    clock = sweep.TimeLeft(log, jobs)
+    # four finished jobs rerun at the default no-op time; open_box's four at close_door's times
+    assert clock.seconds_left(jobs, {}, slots=1) == pytest.approx(4 * sweep.TimeLeft.NOOP_SECONDS + 40 + 100 + 80 + 20)
+    assert clock.seconds_left(jobs, {}, slots=2) == pytest.approx((4 * 5.0 + 240) / 2)
+    clock.finished(names[0], {"recorded": 2, "newly_recorded": 0, "expert_failures": 0, "seconds": 1.0})  # a no-op rerun
+    clock.finished(names[2], {"episodes_run": 0, "already_stored": 4, "seconds": 3.0})
+    # measured no-ops replace the default; a slower from-scratch time moves the median
+    clock.finished(names[6], {"episodes_run": 4, "already_stored": 0, "seconds": 120.0})
+    assert clock.seconds_left(jobs[5:], {}, slots=1) == pytest.approx(100 + (80 + 120) / 2 + 20)
+    assert clock.seconds_left(jobs[1:2], {}, slots=1) == pytest.approx(2.0)  # median of the no-ops 1 and 3
+    assert sweep.TimeLeft(tmp_path / "missing.log", jobs).seconds_left(jobs, {}, 2) is None  # nothing measured yet
