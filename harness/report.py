@@ -269,6 +269,22 @@ def build_ablation(df, meta: dict, out: Path, title: str, command: str | None = 
             "csv": [str(out / "per_task.csv")]}
 
 
+def demos_note(results_path: str, tasks: list[str], requested: str | None) -> str:
+    """Demos per task as recorded in the sweep's folder (out/demos/TASK beside the results
+    store), naming the tasks that got fewer than requested; the requested number alone when
+    that folder is not there."""
+    folder = Path(results_path).parent / "demos"
+    counts = {t: len(list((folder / t).glob("*.mcap"))) for t in tasks if (folder / t).is_dir()}
+    if not counts:
+        return requested or "see the sweep spec"
+    usual = max(set(counts.values()), key=list(counts.values()).count)
+    fewer = ", ".join(f"{t} {n}" for t, n in sorted(counts.items()) if n != usual)
+    note = f"{usual}" + (f", except {fewer}" if fewer else "")
+    if fewer or (requested and str(usual) != str(requested)):
+        note += f" (requested {requested or '?'}; a seed whose expert fails is skipped, not replaced)"
+    return note
+
+
 def build(results_path: str, out_dir: str, title: str, label: str | None = None, demos: str | None = None,
           command: str | None = None, wall: str | None = None) -> dict:
     import polars as pl
@@ -297,6 +313,7 @@ def build(results_path: str, out_dir: str, title: str, label: str | None = None,
         except Exception:  # noqa: BLE001 - a task no longer in the suite still gets reported
             groups.setdefault("?", []).append(t)
     episodes = sorted(set(pt["n"].to_list()))
+    learned_tasks = sorted(set(df.filter(pl.col("method") != "expert")["task"]))
     seeds = sorted(x for x in set(df["train_seed"].drop_nulls().to_list()))
     presets = sorted(x for x in set(df["preset"].drop_nulls().to_list()))
     lines = [f"# {title}", ""]
@@ -305,7 +322,7 @@ def build(results_path: str, out_dir: str, title: str, label: str | None = None,
     lines += [
         f"- episodes per task and method: {', '.join(map(str, episodes))} (paired: every method sees the same episode keys;"
         f" test seeds from {registry.TEST_SEED_START})",
-        f"- training seeds: {', '.join(map(str, seeds)) or '-'}; preset: {', '.join(presets) or '-'}; demos per task: {demos or 'see the sweep spec'}",
+        f"- training seeds: {', '.join(map(str, seeds)) or '-'}; preset: {', '.join(presets) or '-'}; demos per task: {demos_note(results_path, learned_tasks, demos)}",
         *_provenance(df),
         "- success = the task's test held at some control step (success_once, as RLBench); cells: rate (k/n) [Wilson 95% interval];"
         " the checkpoint evaluated is the last one of training",

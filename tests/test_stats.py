@@ -55,3 +55,18 @@ def test_report_tables_pair_episodes_and_show_reported_rows_apart(tmp_path):
     assert "timeout x4" in text
     paired = (tmp_path / "out" / "paired.csv").read_text()
     assert "expert" in paired and s["rows"] == 18
+    assert "demos per task: see the sweep spec" in text  # no demos folder beside the store
+
+
+def test_report_counts_the_demos_each_task_got(tmp_path):
+    from harness import report
+
+    for task, n in (("close_door", 3), ("open_box", 3), ("wipe_desk", 2)):
+        (tmp_path / "demos" / task).mkdir(parents=True)
+        for i in range(n):
+            (tmp_path / "demos" / task / f"{task}_v0_s{i}.mcap").write_bytes(b"")
+    db = str(tmp_path / "results.sqlite")
+    assert report.demos_note(db, ["close_door", "open_box"], "3") == "3"
+    assert report.demos_note(db, ["close_door", "open_box", "wipe_desk"], "3") == (
+        "3, except wipe_desk 2 (requested 3; a seed whose expert fails is skipped, not replaced)")
+    assert report.demos_note(str(tmp_path / "elsewhere" / "r.sqlite"), ["close_door"], "3") == "3"
