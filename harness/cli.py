@@ -106,7 +106,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--label", default=None, help="a line shown in bold under the title (e.g. 'pipeline check, not results')")
     p.add_argument("--demos", default=None, help="demos per task, for the header")
     p.add_argument("--command-line", default=None, help="the command that produced the results, for the header")
-    p.add_argument("--wall", default=None, help="its wall time, for the header")
+    p.add_argument("--wall", default=None, help="its wall time, for the header (default: the sweep's own record of its runs)")
     _add_json(p)
     b = sub.add_parser("bench", help="benchmarks").add_subparsers(dest="bench_command", required=True)
     p = b.add_parser("policy", help="latency per macro step (encoder, each ghost stage, all denoising steps)")

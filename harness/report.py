@@ -225,6 +225,12 @@ def failures_table(pt, label: str, cameras: bool) -> list[str]:
     return lines + [""]
 
 
+def command_lines(command: str | None, wall: str | None) -> list[str]:
+    if command:
+        return [f"- command: `{command}`" + (f" (wall time {wall})" if wall else "")]
+    return [f"- wall time: {wall}"] if wall else []
+
+
 def _provenance(df) -> list[str]:
     commits = sorted(x for x in set(df["commit_id"].drop_nulls().to_list()))
     machines = sorted(x for x in set(df["machine"].drop_nulls().to_list()))
@@ -249,8 +255,7 @@ def build_ablation(df, meta: dict, out: Path, title: str, command: str | None = 
              f"- base benchmark: {meta['base']} (its demos and checkpoints); cameras: {meta['camera']}",
              f"- episodes per task and arm: {', '.join(map(str, sorted(set(pt['n'].to_list()))))} (paired: the same episode keys)",
              ] + _provenance(df)
-    if command:
-        lines.append(f"- command: `{command}`" + (f" (wall time {wall})" if wall else ""))
+    lines += command_lines(command, wall)
     lines += ["", "## Success per arm", "", *group_table(pt, tasks, meta["camera"], {}, methods=meta["arms"], header="arm"), ""]
     if pr.height:
         vs = pr.filter((pl.col("method_a") == default) | (pl.col("method_b") == default))
@@ -298,6 +303,11 @@ def build(results_path: str, out_dir: str, title: str, label: str | None = None,
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     meta_path = Path(results_path).with_name("ablation.json")
+    if wall is None:
+        from harness.sweep import format_wall, wall_time
+
+        w = wall_time(Path(results_path).parent)
+        wall = format_wall(w) if w else None
     if meta_path.exists():
         return build_ablation(df, json.loads(meta_path.read_text()), out, title, command, wall)
     pt = per_task(df)
@@ -327,8 +337,7 @@ def build(results_path: str, out_dir: str, title: str, label: str | None = None,
         "- success = the task's test held at some control step (success_once, as RLBench); cells: rate (k/n) [Wilson 95% interval];"
         " the checkpoint evaluated is the last one of training",
     ]
-    if command:
-        lines.append(f"- command: `{command}`" + (f" (wall time {wall})" if wall else ""))
+    lines += command_lines(command, wall)
     lines.append("")
     for group, name, paper in (("A", "Table 1: the Hiveformer ten tasks (group A)", "table1"),
                                ("B", "Table 2: tasks that need continuous interaction (group B)", "table2")):

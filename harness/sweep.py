@@ -362,6 +362,52 @@ class TimeLeft:
             total += cost
         return total / max(1, slots)
 
+RUNS_LOG = "sweep_runs.jsonl"
+
+
+def wall_time(out: str | Path) -> dict | None:
+    """The wall time a sweep has taken over all its runs (a killed and resumed sweep has
+    several): each run counts from its start to the last job it finished, so the time a
+    killed run spent on unfinished work is not counted, and stretches between runs are not
+    either. None when the folder has no record of its runs (sweeps from before it kept one)."""
+    out = Path(out)
+    if not (out / RUNS_LOG).exists():
+        return None
+    starts, commits = [], []
+    for line in (out / RUNS_LOG).read_text().splitlines():
+        try:
+            entry = json.loads(line)
+        except json.JSONDecodeError:
+            continue
+        starts.append(entry["started"])
+        commits.append(entry.get("commit"))
+    ends = []
+    if (out / "sweep.log").exists():
+        for line in (out / "sweep.log").read_text().splitlines():
+            try:
+                at = json.loads(line).get("at")
+            except json.JSONDecodeError:
+                continue
+            if at is not None:
+                ends.append(at)
+    order = sorted(range(len(starts)), key=lambda i: starts[i])
+    total = 0.0
+    for k, i in enumerate(order):
+        nxt = starts[order[k + 1]] if k + 1 < len(order) else float("inf")
+        mine = [a for a in ends if starts[i] <= a < nxt]
+        total += max(mine) - starts[i] if mine else 0.0
+    return {"seconds": round(total, 1), "runs": len(starts), "commits": sorted({c for c in commits if c})}
+
+
+def format_wall(w: dict) -> str:
+    s = int(round(w["seconds"]))
+    text = f"{s // 3600} h {s % 3600 // 60} min" if s >= 3600 else f"{s // 60} min {s % 60} s"
+    if w["runs"] > 1:
+        text += f" over {w['runs']} runs of the resumed sweep, each to its last finished job"
+    if len(w["commits"]) > 1:
+        text += f"; runs at commits {', '.join(w['commits'])}"
+    return text
+
 def run_job(job: Job) -> dict:
     """Run one job in this process; returns what it did. Idempotent."""
     t0 = time.perf_counter()
@@ -513,6 +559,10 @@ def run(spec: Spec | Ablation, progress: bool = True, log=None, backend: str = "
             "kind": "inference" if spec.factor in INFERENCE_FACTORS else "training"}, indent=1))
     log_path = Path(spec.out) / "sweep.log"
     clock = TimeLeft(log_path, jobs)
+    from harness.provenance import git_commit
+
+    with open(Path(spec.out) / RUNS_LOG, "a") as f:  # one line per run of this sweep, for its total wall time
+        f.write(json.dumps({"started": round(time.time(), 1), "commit": git_commit(), "jobs": len(jobs)}) + "\n")
     state = {}  # name -> "ok" | "failed" | "skipped"
     running = {}
     bar = tqdm(total=len(jobs), desc=f"sweep {spec.name}", unit="job", disable=not progress, file=sys.stderr)
@@ -520,7 +570,7 @@ def run(spec: Spec | Ablation, progress: bool = True, log=None, backend: str = "
 
     def note(name, ok, info):
         state[name] = "ok" if ok else "failed"
-        line = json.dumps({"job": name, "ok": ok, **info})
+        line = json.dumps({"job": name, "ok": ok, **info, "at": round(time.time(), 1)})
         with open(log_path, "a") as f:
             f.write(line + "\n")
         if log is not None:
@@ -545,7 +595,8 @@ def run(spec: Spec | Ablation, progress: bool = True, log=None, backend: str = "
                     state[j.name] = "skipped"
                     bar.update(1)
                     with open(log_path, "a") as f:
-                        f.write(json.dumps({"job": j.name, "ok": False, "skipped": "a job it needs failed"}) + "\n")
+                        f.write(json.dumps({"job": j.name, "ok": False, "skipped": "a job it needs failed",
+                                            "at": round(time.time(), 1)}) + "\n")
                     continue
                 if all(d == "ok" for d in deps) and len(running) < jobs_runner.slots:
                     running[j.name] = jobs_runner.submit(j)

@@ -13,6 +13,6 @@ STATUS=0
 $HARNESS sweep "$SPEC" || STATUS=$?
 WALL=$(( $(date +%s) - START ))
 $HARNESS report "$OUT/results.sqlite" --out "$REPORT" --title "Ablation: $NAME" \
-  --command-line "make ablation SPEC=$SPEC" --wall "$((WALL / 60)) min $((WALL % 60)) s"
-echo "[ablation] wrote $REPORT/README.md (sweep wall time ${WALL} s)"
+  --command-line "make ablation SPEC=$SPEC"
+echo "[ablation] wrote $REPORT/README.md (this run of the sweep: ${WALL} s; the report counts all its runs)"
 exit $STATUS

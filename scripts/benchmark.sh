@@ -27,6 +27,6 @@ STATUS=0
 $HARNESS sweep "$SPEC" "${TASK_ARGS[@]}" || STATUS=$?
 WALL=$(( $(date +%s) - START ))
 $HARNESS report "$OUT/results.sqlite" --out "$REPORT" --title "$TITLE" ${LABEL:+--label "$LABEL"} --demos "$DEMOS" \
-  --command-line "make benchmark PRESET=$PRESET${TASKS:+ TASKS=\"$TASKS\"}" --wall "$((WALL / 60)) min $((WALL % 60)) s"
-echo "[benchmark] wrote $REPORT/README.md (sweep wall time ${WALL} s)"
+  --command-line "make benchmark PRESET=$PRESET${TASKS:+ TASKS=\"$TASKS\"}"
+echo "[benchmark] wrote $REPORT/README.md (this run of the sweep: ${WALL} s; the report counts all its runs)"
 exit $STATUS

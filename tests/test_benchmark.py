@@ -18,7 +18,7 @@ def test_smoke_benchmark_runs_the_whole_pipeline_and_reports():
     out = subprocess.run(["bash", "scripts/benchmark.sh", "smoke"], cwd=ROOT, capture_output=True, text=True, timeout=2400, env=env)
     assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-3000:]
     report = (ROOT / "runs/benchmark/smoke/report/README.md").read_text()
-    assert "not results" in report and "commit:" in report and "machine:" in report
+    assert "not results" in report and "commit:" in report and "machine:" in report and "(wall time " in report
     assert "Table 1" in report and "Table 2" in report and "Table 4" in report and "McNemar" in report
     for method in ("chained_diffuser", "act3d_planner", "act3d_regression", "openloop_diffusion", "expert"):
         assert f"| {method} (measured) |" in report, method

@@ -227,3 +227,24 @@ def test_time_left_after_a_restart_counts_finished_jobs_as_reruns_and_the_rest_a
     assert clock.seconds_left(jobs[5:], {}, slots=1) == pytest.approx(100 + (80 + 120) / 2 + 20)
     assert clock.seconds_left(jobs[1:2], {}, slots=1) == pytest.approx(2.0)  # median of the no-ops 1 and 3
     assert sweep.TimeLeft(tmp_path / "missing.log", jobs).seconds_left(jobs, {}, 2) is None  # nothing measured yet
+
+
+def test_wall_time_of_a_resumed_sweep_sums_its_runs_to_their_last_finished_jobs(tmp_path):
+    from harness import sweep
+
+    (tmp_path / sweep.RUNS_LOG).write_text("\n".join(json.dumps(x) for x in [
+        {"started": 1000.0, "commit": "aaa", "jobs": 3},
+        {"started": 5000.0, "commit": "bbb", "jobs": 3},  # the first run was killed at some point after 1900
+        {"started": 9000.0, "commit": "bbb", "jobs": 3},  # a rerun that finds everything done
+    ]) + "\n")
+    (tmp_path / "sweep.log").write_text("\n".join(json.dumps(x) for x in [
+        {"job": "demos a", "ok": True, "seconds": 500.0, "at": 1500.0},
+        {"job": "train a x seed0", "ok": True, "seconds": 400.0, "at": 1900.0},
+        {"job": "eval a x seed0 default", "ok": True, "seconds": 3600.0, "at": 8600.0},
+        {"job": "eval a x seed0 default", "ok": True, "seconds": 2.0, "at": 9002.0},
+    ]) + "\n" + '{"job": "ev')
+    w = sweep.wall_time(tmp_path)
+    assert w == {"seconds": 900.0 + 3600.0 + 2.0, "runs": 3, "commits": ["aaa", "bbb"]}
+    assert sweep.format_wall(w) == "1 h 15 min over 3 runs of the resumed sweep, each to its last finished job; runs at commits aaa, bbb"
+    assert sweep.format_wall({"seconds": 75.0, "runs": 1, "commits": ["aaa"]}) == "1 min 15 s"
+    assert sweep.wall_time(tmp_path / "nothing") is None
