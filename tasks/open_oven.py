@@ -99,8 +99,9 @@ class OpenOven(RigTask):
 
     def evaluate(self):
         a = self.door_angle()
-        holding = bool(self.agent.is_grasping(self.door_link)[0])
-        return {"success": torch.tensor([a > self.SUCCESS_ANGLE and not holding]), "door_angle": torch.tensor([a])}
+        # the contact query only where it decides (it costs more than the physics step)
+        ok = a > self.SUCCESS_ANGLE and not bool(self.agent.is_grasping(self.door_link)[0])
+        return {"success": torch.tensor([ok]), "door_angle": torch.tensor([a])}
 
     def failure_detail(self) -> str:
         return f"door at {np.rad2deg(self.door_angle()):.0f} deg (needs > 80 with the gripper empty)"

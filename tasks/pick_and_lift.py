@@ -124,9 +124,9 @@ class PickAndLift(RigTask):
     def evaluate(self):
         if not hasattr(self, "marker_world"):
             return {"success": torch.tensor([False])}
-        grasped, inside = self.grasped(), self.in_cone()
-        return {"success": torch.tensor([grasped and inside]), "grasped": torch.tensor([grasped]),
-                "in_cone": torch.tensor([inside])}
+        inside = self.in_cone()
+        # the contact query only where it decides (it costs more than the physics step)
+        return {"success": torch.tensor([inside and self.grasped()]), "in_cone": torch.tensor([inside])}
 
     def failure_detail(self) -> str:
         pos, _ = self._target_pose()

@@ -157,9 +157,9 @@ class PickUpCup(RigTask):
     def evaluate(self):
         if not hasattr(self, "zone"):
             return {"success": torch.tensor([False])}
-        grasped, inside = self.grasped(), self.in_zone()
-        return {"success": torch.tensor([grasped and not inside]), "grasped": torch.tensor([grasped]),
-                "in_start_zone": torch.tensor([inside])}
+        inside = self.in_zone()
+        # the contact query only where it decides (it costs more than the physics step)
+        return {"success": torch.tensor([not inside and self.grasped()]), "in_start_zone": torch.tensor([inside])}
 
     def failure_detail(self) -> str:
         p = self.target.pose.p[0].cpu().numpy()

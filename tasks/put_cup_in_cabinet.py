@@ -142,8 +142,8 @@ class PutCupInCabinet(RigTask):
         sign = 1.0 if self.side == "left" else -1.0
         inside = (self.BOARD <= x <= self.DEPTH - self.BOARD) and (self.BOARD / 2 < sign * y < self.WIDTH / 2 - self.BOARD) \
             and (self.BOARD <= z <= self.HEIGHT - self.BOARD)
-        holding = bool(self.agent.is_grasping(self.cup)[0])
-        ok = inside and not holding and self.slide(self.side) > self.SUCCESS_SLIDE
+        # the contact query last, only where it decides (it costs more than the physics step)
+        ok = inside and self.slide(self.side) > self.SUCCESS_SLIDE and not bool(self.agent.is_grasping(self.cup)[0])
         return {"success": torch.tensor([ok])}
 
     def failure_detail(self) -> str:

@@ -162,8 +162,9 @@ class PutKnifeOnChoppingBoard(RigTask):
         board_top = 2 * self.BOARD_HALF[2]
         over = bool(np.all(np.abs(centre[:2] - self.board_local[:2]) <= self.ZONE_HALF))
         resting = bool(low[2] >= board_top - self.SINK and high[2] <= board_top + self.LYING_HEIGHT)
-        holding = bool(self.agent.is_grasping(self.knife)[0])
-        return {"success": torch.tensor([over and resting and not holding])}
+        # the contact query only where it decides (it costs more than the physics step)
+        ok = over and resting and not bool(self.agent.is_grasping(self.knife)[0])
+        return {"success": torch.tensor([ok])}
 
     def failure_detail(self) -> str:
         centre, low, high = self.knife_box()

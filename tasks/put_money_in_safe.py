@@ -76,8 +76,8 @@ class PutMoneyInSafe(RigTask):
         if not hasattr(self, "frame"):
             return {"success": torch.tensor([False])}
         inside = safe.in_shelf_zone(self._money_local(), self.shelf)
-        holding = bool(self.agent.is_grasping(self.money)[0])
-        return {"success": torch.tensor([inside and not holding])}
+        # the contact query only where it decides (it costs more than the physics step)
+        return {"success": torch.tensor([bool(inside) and not bool(self.agent.is_grasping(self.money)[0])])}
 
     def failure_detail(self) -> str:
         c = self._money_local()

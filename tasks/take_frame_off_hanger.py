@@ -107,8 +107,9 @@ class TakeFrameOffHanger(RigTask):
         c = self._frame_local()
         in_square = np.all(np.abs(c[:2] - self.target_local[:2]) <= self.TARGET_HALF)
         lying = c[2] < self.LYING_Z
-        holding = bool(self.agent.is_grasping(self.frame_actor)[0])
-        return {"success": torch.tensor([bool(in_square and lying and not holding)])}
+        # the contact query only where it decides (it costs more than the physics step)
+        ok = bool(in_square and lying) and not bool(self.agent.is_grasping(self.frame_actor)[0])
+        return {"success": torch.tensor([ok])}
 
     def failure_detail(self) -> str:
         c = self._frame_local()

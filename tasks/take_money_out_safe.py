@@ -85,8 +85,9 @@ class TakeMoneyOutSafe(RigTask):
     def evaluate(self):
         if not hasattr(self, "frame"):
             return {"success": torch.tensor([False])}
-        holding = bool(self.agent.is_grasping(self.stacks[self.shelf])[0])
-        return {"success": torch.tensor([self._in_zone(self._stack_local()) and not holding])}
+        # the contact query only where it decides (it costs more than the physics step)
+        ok = bool(self._in_zone(self._stack_local())) and not bool(self.agent.is_grasping(self.stacks[self.shelf])[0])
+        return {"success": torch.tensor([ok])}
 
     def failure_detail(self) -> str:
         c = self._stack_local()
