@@ -116,6 +116,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--ghost-points", type=int, nargs=3, default=None, metavar=("S1", "S2", "S3"))
     p.add_argument("--repeats", type=int, default=5)
     _add_json(p)
+    p = b.add_parser("control", help="milliseconds per control step of each task's env, split into controller, physics and success test")
+    p.add_argument("--tasks", nargs="+", default=None, help="default: every built task")
+    p.add_argument("--steps", type=int, default=200)
+    p.add_argument("--seed", type=int, default=1000000)
+    _add_json(p)
     return parser
 
 
@@ -145,6 +150,10 @@ def main(argv: list[str] | None = None) -> int:
         from harness import eval_cli
 
         return eval_cli.main(args)
+    if args.command == "bench" and args.bench_command == "control":
+        from harness import task_cli
+
+        return task_cli.bench_control_main(args)
     if args.command in ("train", "eval-keyposes", "bench", "plot-training"):
         from harness import policy_cli
 

@@ -1,4 +1,5 @@
-"""`harness tasks list | check`: the suite, and the scripted experts' success per task."""
+"""`harness tasks list | check | table`: the suite, and the scripted experts' success per
+task; `harness bench control`: where a control step's time goes."""
 
 from __future__ import annotations
 
@@ -136,7 +137,85 @@ def table(tasks: list[str], episodes: int, seed_start: int | None, out: Path, ti
     return {"tasks": summaries, "wall_seconds": wall, "out": str(out)}
 
 
-def main(args) -> int:
+def bench_control(tasks: list[str], steps: int, seed: int) -> list[dict]:
+    """Milliseconds per control step of each task's env as the executor drives it (absolute
+    pose targets wobbling around the start pose, observations skipped), split into the
+    physics substeps and the task's success test (both timed inside env.step), ManiSkill's
+    pd_ee_pose controller with the rest of env.step, and our pose-to-action conversion.
+    A failing learned policy's evaluation costs its control budget times this."""
+    import time
+
+    from harness import control
+
+    rows = []
+    for task in tasks:
+        env, _ = registry.make_env(task, obs_mode="rgb+depth+segmentation")
+        try:
+            env.reset(seed=seed, options={"variation": 0})
+            u = env.unwrapped
+            u.skip_observation = True
+            spent = {"physics": 0.0, "success": 0.0}
+
+            def timed(fn, part):
+                def wrapper(*a, **k):
+                    t = time.perf_counter()
+                    try:
+                        return fn(*a, **k)
+                    finally:
+                        spent[part] += time.perf_counter() - t
+                return wrapper
+
+            u.scene.step = timed(u.scene.step, "physics")  # instance attributes: env.step looks them up there
+            u.evaluate = timed(u.evaluate, "success")
+            p0 = control.tcp_pose(env)
+            targets = []
+            for i in range(steps + 10):
+                t = p0.copy()
+                t[0] += 0.03 * np.sin(i / 20)
+                t[2] += 0.02 * np.cos(i / 15)
+                targets.append(t)
+            for t in targets[:10]:  # warm-up
+                env.step(control.ee_action(env, t, 1.0))
+            spent.update(physics=0.0, success=0.0)
+            action_s = step_s = 0.0
+            for t in targets[10:]:
+                t0 = time.perf_counter()
+                a = control.ee_action(env, t, 1.0)
+                t1 = time.perf_counter()
+                env.step(a)
+                action_s += t1 - t0
+                step_s += time.perf_counter() - t1
+        finally:
+            env.close()
+        ms = lambda x: round(x / steps * 1e3, 3)  # noqa: E731
+        rows.append({"task": task, "steps": steps, "substeps": u.sim_freq // u.control_freq, "env_step_ms": ms(step_s),
+                     "physics_ms": ms(spent["physics"]), "success_test_ms": ms(spent["success"]), "action_ms": ms(action_s),
+                     "controller_and_rest_ms": ms(step_s - spent["physics"] - spent["success"])})
+    return rows
+
+def bench_control_main(args) -> int:
+    tasks = args.tasks or registry.built_tasks()
+    try:
+        for t in tasks:
+            registry.task_class(t)
+    except (KeyError, ValueError) as e:
+        print(f"error: {e.args[0] if e.args else e}", file=sys.stderr)
+        return 2
+    if args.steps < 1:
+        print("--steps must be at least 1", file=sys.stderr)
+        return 2
+    from harness.provenance import machine
+
+    rows = bench_control(tasks, args.steps, args.seed)
+    if args.json:
+        print(json.dumps({"machine": machine(), "rows": rows}))
+        return 0
+    print(f"ms per control step ({args.steps} steps per task; {machine()})")
+    print(f"{'task':<38} {'env.step':>9} {'controller+':>12} {'physics':>9} {'success':>8} {'action':>8}")
+    for r in rows:
+        print(f"{r['task']:<38} {r['env_step_ms']:>9.2f} {r['controller_and_rest_ms']:>12.2f} {r['physics_ms']:>9.2f}"
+              f" {r['success_test_ms']:>8.2f} {r['action_ms']:>8.2f}")
+    return 0
     if args.tasks_command == "list":
         rows = list_tasks()
         if args.json:

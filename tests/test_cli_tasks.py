@@ -53,3 +53,17 @@ def test_tasks_check_unknown_task_lists_the_suite():
 def test_tasks_check_unknown_variation():
     out = run("tasks", "check", "--task", "open_fridge", "--episodes", "1", "--variation", "3")
     assert out.returncode == 2 and "variations 0..0" in out.stderr
+
+
+def test_bench_control_splits_a_control_step_into_its_parts():
+    out = run("bench", "control", "--tasks", "reach_target", "put_cup_in_cabinet", "--steps", "5", "--json")
+    assert out.returncode == 0, out.stderr[-2000:]
+    result = json.loads(out.stdout)
+    assert "cores" in result["machine"]
+    assert [r["task"] for r in result["rows"]] == ["reach_target", "put_cup_in_cabinet"]
+    for r in result["rows"]:
+        assert r["steps"] == 5 and r["substeps"] == 5
+        assert 0 < r["physics_ms"] and 0 < r["success_test_ms"] and 0 < r["action_ms"]
+        assert r["env_step_ms"] >= r["controller_and_rest_ms"] > 0
+    bad = run("bench", "control", "--tasks", "nope")
+    assert bad.returncode == 2 and "unknown task 'nope'" in bad.stderr
