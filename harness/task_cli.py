@@ -216,6 +216,9 @@ def bench_control_main(args) -> int:
         print(f"{r['task']:<38} {r['env_step_ms']:>9.2f} {r['controller_and_rest_ms']:>12.2f} {r['physics_ms']:>9.2f}"
               f" {r['success_test_ms']:>8.2f} {r['action_ms']:>8.2f}")
     return 0
+
+
+def main(args) -> int:
     if args.tasks_command == "list":
         rows = list_tasks()
         if args.json:
