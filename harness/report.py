@@ -221,7 +221,7 @@ def failures_table(pt, label: str, cameras: bool) -> list[str]:
              "| --- | --- |" + (" --- |" if cameras else "") + " --- | --- |"]
     for r in pt.iter_rows(named=True):
         lines.append(f"| {r['task']} | {r['method']} |" + (f" {r['camera']} |" if cameras else "")
-                     + f" {r['failures'] or '-'} | {r['s_per_episode']:.1f} |")
+                     + f" {r['failures'] or '-'} | {'-' if r['s_per_episode'] is None else format(r['s_per_episode'], '.1f')} |")
     return lines + [""]
 
 
@@ -231,13 +231,42 @@ def command_lines(command: str | None, wall: str | None) -> list[str]:
     return [f"- wall time: {wall}"] if wall else []
 
 
-def _provenance(df) -> list[str]:
+def checkpoint_commits(df, results_path: str | None) -> dict[str, list[str]]:
+    """The commit each evaluated checkpoint was trained at (its config.json), as
+    {commit: ["task method", ...]}. A checkpoint path is tried as stored (relative to where
+    the sweep ran) and then below the results store's folder, for a report made elsewhere."""
+    out: dict[str, list[str]] = {}
+    rows = df.filter(df["checkpoint"].is_not_null()).unique(["task", "method", "checkpoint"]).sort(["task", "method"])
+    for r in rows.iter_rows(named=True):
+        ckpt = Path(r["checkpoint"])
+        candidates = [ckpt]
+        if results_path and "checkpoints" in ckpt.parts:
+            candidates.append(Path(results_path).parent / Path(*ckpt.parts[ckpt.parts.index("checkpoints"):]))
+        for c in candidates:
+            try:
+                commit = json.loads((c / "config.json").read_text()).get("commit") or "unknown"
+            except (OSError, ValueError):
+                continue
+            out.setdefault(commit, []).append(f"{r['task']} {r['method']}")
+            break
+    return out
+
+
+def _provenance(df, results_path: str | None = None) -> list[str]:
     commits = sorted(x for x in set(df["commit_id"].drop_nulls().to_list()))
     machines = sorted(x for x in set(df["machine"].drop_nulls().to_list()))
-    return [f"- commit: {', '.join(commits) or '-'}; machine: {'; '.join(machines) or '-'}"]
+    lines = [f"- commit: {', '.join(commits) or '-'} (evaluation); machine: {'; '.join(machines) or '-'}"]
+    trained = checkpoint_commits(df, results_path)
+    if trained:
+        by_count = sorted(trained.items(), key=lambda kv: -len(kv[1]))
+        parts = [f"{by_count[0][0]} ({len(by_count[0][1])} checkpoints)"]
+        parts += [f"{c} ({len(names)}: {', '.join(names)})" for c, names in by_count[1:]]
+        lines.append(f"- checkpoints trained at: {'; '.join(parts)}")
+    return lines
 
 
-def build_ablation(df, meta: dict, out: Path, title: str, command: str | None = None, wall: str | None = None) -> dict:
+def build_ablation(df, meta: dict, out: Path, title: str, command: str | None = None, wall: str | None = None,
+                   results_path: str | None = None) -> dict:
     """An ablation store (harness sweep of an ablation spec): one table with the arms as
     rows, and each arm paired with the default arm on the same episodes."""
     import polars as pl
@@ -254,7 +283,7 @@ def build_ablation(df, meta: dict, out: Path, title: str, command: str | None = 
              + ", ".join(f"`{json.dumps(v)}`" + (" (default)" if v == meta["default"] else "") for v in meta["values"]),
              f"- base benchmark: {meta['base']} (its demos and checkpoints); cameras: {meta['camera']}",
              f"- episodes per task and arm: {', '.join(map(str, sorted(set(pt['n'].to_list()))))} (paired: the same episode keys)",
-             ] + _provenance(df)
+             ] + _provenance(df, results_path)
     lines += command_lines(command, wall)
     lines += ["", "## Success per arm", "", *group_table(pt, tasks, meta["camera"], {}, methods=meta["arms"], header="arm"), ""]
     if pr.height:
@@ -309,7 +338,7 @@ def build(results_path: str, out_dir: str, title: str, label: str | None = None,
         w = wall_time(Path(results_path).parent)
         wall = format_wall(w) if w else None
     if meta_path.exists():
-        return build_ablation(df, json.loads(meta_path.read_text()), out, title, command, wall)
+        return build_ablation(df, json.loads(meta_path.read_text()), out, title, command, wall, results_path)
     pt = per_task(df)
     pr = paired(df)
     spread = seed_spread(df)
@@ -333,7 +362,7 @@ def build(results_path: str, out_dir: str, title: str, label: str | None = None,
         f"- episodes per task and method: {', '.join(map(str, episodes))} (paired: every method sees the same episode keys;"
         f" test seeds from {registry.TEST_SEED_START})",
         f"- training seeds: {', '.join(map(str, seeds)) or '-'}; preset: {', '.join(presets) or '-'}; demos per task: {demos_note(results_path, learned_tasks, demos)}",
-        *_provenance(df),
+        *_provenance(df, results_path),
         "- success = the task's test held at some control step (success_once, as RLBench); cells: rate (k/n) [Wilson 95% interval];"
         " the checkpoint evaluated is the last one of training",
     ]

@@ -70,3 +70,26 @@ def test_report_counts_the_demos_each_task_got(tmp_path):
     assert report.demos_note(db, ["close_door", "open_box", "wipe_desk"], "3") == (
         "3, except wipe_desk 2 (requested 3; a seed whose expert fails is skipped, not replaced)")
     assert report.demos_note(str(tmp_path / "elsewhere" / "r.sqlite"), ["close_door"], "3") == "3"
+
+
+def test_report_names_the_commits_checkpoints_were_trained_at(tmp_path):
+    import json
+
+    from harness import report
+    from harness import results as store
+
+    db = tmp_path / "out" / "results.sqlite"
+    db.parent.mkdir()
+    for task, commit in (("close_door", "aaa"), ("open_box", "aaa"), ("wipe_desk", "bbb")):
+        ckpt = tmp_path / "out" / "checkpoints" / task / "act3d_planner" / "seed0"
+        ckpt.mkdir(parents=True)
+        (ckpt / "config.json").write_text(json.dumps({"commit": commit}))
+        store.append(db, {"task": task, "method": "act3d_planner", "checkpoint_hash": commit, "camera": "default", "variation": 0,
+                          "episode_index": 0, "seed": 1000000, "macro_steps": 1, "control_steps": 10, "success_once": True,
+                          "success_at_end": True, "train_seed": 0, "commit_id": "ccc",
+                          # stored relative to where the sweep ran, as sweeps do: found below the store's folder
+                          "checkpoint": f"runs/benchmark/cpu/checkpoints/{task}/act3d_planner/seed0"})
+    report.build(str(db), str(tmp_path / "rep"), "t")
+    text = (tmp_path / "rep" / "README.md").read_text()
+    assert "- commit: ccc (evaluation)" in text
+    assert "- checkpoints trained at: aaa (2 checkpoints); bbb (1: wipe_desk act3d_planner)" in text
