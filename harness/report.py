@@ -76,9 +76,14 @@ def seed_spread(df):
                                                         pl.len().alias("n_seeds")))
 
 
+POOLED = "all tasks (pooled)"  # the task name of the paired rows over every task
+
+
 def paired(df):
     """McNemar comparisons of every pair of methods on the same episodes (same task,
-    camera, variation, episode index, seed and training seed where both have one)."""
+    camera, variation, episode index, seed and training seed where both have one), per
+    task and pooled over tasks (task POOLED): with few episodes per task, only the pooled
+    rows can tell methods apart."""
     import polars as pl
 
     key = ["task", "camera", "variation", "episode_index", "seed"]
@@ -90,7 +95,9 @@ def paired(df):
         # an expert row has no training seed: pair it with every seed of the other method
         on = key + (["train_seed"] if da["train_seed"].null_count() == 0 and db["train_seed"].null_count() == 0 else [])
         j = da.join(db, on=on, how="inner")
-        for (task, camera), part in j.group_by(["task", "camera"]):
+        # per task, and pooled over every task both methods ran (per camera setting)
+        pooled = [((POOLED, camera), part) for (camera,), part in j.group_by(["camera"])]
+        for (task, camera), part in list(j.group_by(["task", "camera"])) + pooled:
             n = part.height
             bb = int(((part["sa"] == 1) & (part["sb"] == 0)).sum())
             cc = int(((part["sa"] == 0) & (part["sb"] == 1)).sum())
@@ -379,7 +386,8 @@ def build(results_path: str, out_dir: str, title: str, label: str | None = None,
     if pr.height:
         lines += ["## Paired comparisons (McNemar exact test; difference a - b with a 95% interval)", "",
                   "| task | camera | a | b | n | a only | b only | a - b (points) | p |", "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
-        for r in pr.sort(["task", "camera", "method_a", "method_b"]).iter_rows(named=True):
+        pooled_first = pr.with_columns((pl.col("task") != POOLED).alias("_per_task"))
+        for r in pooled_first.sort(["_per_task", "task", "camera", "method_a", "method_b"]).iter_rows(named=True):
             lines.append(f"| {r['task']} | {r['camera']} | {r['method_a']} | {r['method_b']} | {r['n']} | {r['a_only']} | {r['b_only']} | "
                          f"{100 * r['difference']:.0f} [{100 * r['diff_lo']:.0f}, {100 * r['diff_hi']:.0f}] | {r['mcnemar_p']:.3f} |")
         lines.append("")

@@ -55,6 +55,8 @@ def test_report_tables_pair_episodes_and_show_reported_rows_apart(tmp_path):
     assert "timeout x4" in text
     paired = (tmp_path / "out" / "paired.csv").read_text()
     assert "expert" in paired and s["rows"] == 18
+    # pooled over tasks too: the expert won the 4 episodes the planner lost
+    assert "| all tasks (pooled) | default | act3d_planner | expert | 6 | 0 | 4 |" in text
     assert "demos per task: see the sweep spec" in text  # no demos folder beside the store
 
 
@@ -93,3 +95,26 @@ def test_report_names_the_commits_checkpoints_were_trained_at(tmp_path):
     text = (tmp_path / "rep" / "README.md").read_text()
     assert "- commit: ccc (evaluation)" in text
     assert "- checkpoints trained at: aaa (2 checkpoints); bbb (1: wipe_desk act3d_planner)" in text
+
+
+def test_paired_comparisons_pool_over_tasks(tmp_path):
+    """Two tasks of 3 episodes: the pooled row counts all 6 pairs, the per-task rows 3 each."""
+    from harness import report
+    from harness import results as store
+
+    db = tmp_path / "r.sqlite"
+    for task in ("close_door", "open_box"):
+        for i in range(3):
+            base = {"task": task, "camera": "default", "variation": 0, "episode_index": i, "seed": 1000000 + i,
+                    "macro_steps": 3, "control_steps": 100, "wall_s": 1.0}
+            store.append(db, dict(base, method="expert", checkpoint_hash="expert", success_once=True, success_at_end=True))
+            ok = task == "close_door" and i == 0
+            store.append(db, dict(base, method="chained_diffuser", checkpoint_hash="c", train_seed=0, success_once=ok,
+                                  success_at_end=ok, failure_reason=None if ok else "timeout"))
+    report.build(str(db), str(tmp_path / "out"), "t")
+    text = (tmp_path / "out" / "README.md").read_text()
+    assert "| all tasks (pooled) | default | chained_diffuser | expert | 6 | 0 | 5 | -83 [" in text
+    assert "| close_door | default | chained_diffuser | expert | 3 | 0 | 2 |" in text
+    assert "| open_box | default | chained_diffuser | expert | 3 | 0 | 3 |" in text
+    rows = text.split("## Paired comparisons")[1].splitlines()[4]
+    assert rows.startswith("| all tasks (pooled)")  # pooled rows lead the table
