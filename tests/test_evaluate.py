@@ -159,16 +159,19 @@ def test_sweep_killed_with_kill_9_and_resumed_ends_with_the_rows_of_an_uninterru
         time.sleep(0.5)
     os.killpg(p.pid, signal.SIGKILL)
     p.wait()
-    partial = len(outcome(db))
-    assert 1 <= partial < 6, "the kill came too late to test anything"
+    before = outcome(db)
+    assert 1 <= len(before) < 6, "the kill came too late to test anything"
     r = run("sweep", str(spec), "--json")
     assert r.returncode == 0, r.stderr[-3000:]
     resumed = outcome(db)
+    assert set(before) <= set(resumed)  # every episode finished before the kill kept as it was
     spec_b = tmp_path / "b.toml"
     spec_b.write_text(SPEC.format(out=tmp_path / "b"))
     r = run("sweep", str(spec_b), "--json")
     assert r.returncode == 0, r.stderr[-3000:]
-    assert resumed == outcome(tmp_path / "b" / "results.sqlite")
+    # the same episode keys, each once; not the same outcomes: close_door's expert plans its free moves with mplib's
+    # RRT, so an episode can succeed in one run and fail in the next (seen in a fresh-clone CI run)
+    assert [row[:-1] for row in resumed] == [row[:-1] for row in outcome(tmp_path / "b" / "results.sqlite")]
     assert len(resumed) == 6
 
 
