@@ -107,6 +107,13 @@ def paired(df):
     return pl.DataFrame(rows) if rows else pl.DataFrame(schema={"task": pl.Utf8})
 
 
+def pooled_first(pr, by: list[str]):
+    """Paired rows sorted by `by`, the rows pooled over tasks leading."""
+    import polars as pl
+
+    return pr.with_columns((pl.col("task") != POOLED).alias("_per_task")).sort(["_per_task"] + by)
+
+
 def _cell(k, n, lo, hi) -> str:
     return f"{100 * k / n:.0f}% ({k}/{n}) [{100 * lo:.0f}, {100 * hi:.0f}]"
 
@@ -297,7 +304,7 @@ def build_ablation(df, meta: dict, out: Path, title: str, command: str | None = 
         vs = pr.filter((pl.col("method_a") == default) | (pl.col("method_b") == default))
         lines += [f"## Each arm against the default ({default}; McNemar exact test, difference arm - default with a 95% interval)", "",
                   "| task | arm | n | arm only | default only | arm - default (points) | p |", "| --- | --- | --- | --- | --- | --- | --- |"]
-        for r in vs.sort(["task", "method_a", "method_b"]).iter_rows(named=True):
+        for r in pooled_first(vs, ["task", "method_a", "method_b"]).iter_rows(named=True):
             flip = r["method_a"] == default  # report as arm - default
             arm = r["method_b"] if flip else r["method_a"]
             a_only, d_only = (r["b_only"], r["a_only"]) if flip else (r["a_only"], r["b_only"])
@@ -386,8 +393,7 @@ def build(results_path: str, out_dir: str, title: str, label: str | None = None,
     if pr.height:
         lines += ["## Paired comparisons (McNemar exact test; difference a - b with a 95% interval)", "",
                   "| task | camera | a | b | n | a only | b only | a - b (points) | p |", "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
-        pooled_first = pr.with_columns((pl.col("task") != POOLED).alias("_per_task"))
-        for r in pooled_first.sort(["_per_task", "task", "camera", "method_a", "method_b"]).iter_rows(named=True):
+        for r in pooled_first(pr, ["task", "camera", "method_a", "method_b"]).iter_rows(named=True):
             lines.append(f"| {r['task']} | {r['camera']} | {r['method_a']} | {r['method_b']} | {r['n']} | {r['a_only']} | {r['b_only']} | "
                          f"{100 * r['difference']:.0f} [{100 * r['diff_lo']:.0f}, {100 * r['diff_hi']:.0f}] | {r['mcnemar_p']:.3f} |")
         lines.append("")
