@@ -116,6 +116,22 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--ghost-points", type=int, nargs=3, default=None, metavar=("S1", "S2", "S3"))
     p.add_argument("--repeats", type=int, default=5)
     _add_json(p)
+    p = b.add_parser("train", help="training steps/s and the time of each part of a step, on real demo samples")
+    p.add_argument("--preset", default="cpu", choices=["smoke", "cpu", "paper"])
+    p.add_argument("--method", default="act3d_planner", choices=["chained_diffuser", "act3d_planner", "act3d_regression", "openloop_diffusion"])
+    p.add_argument("--task", default="open_fridge", help="whose demos (default: demos/TASK, else 2 recorded into runs/bench/demos)")
+    p.add_argument("--demos", nargs="+", default=None, help="demo folders to train on")
+    p.add_argument("--steps", type=int, default=20, help="timed steps")
+    p.add_argument("--warmup", type=int, default=3)
+    p.add_argument("--split-steps", type=int, default=5, help="steps timed part by part (median)")
+    p.add_argument("--threads", type=int, default=None, help="libtorch threads (default: libtorch's, one per core)")
+    p.add_argument("--batch-size", type=int, default=None, help="default: the preset's")
+    p.add_argument("--set", action="append", metavar="KEY=VALUE", help="config override, e.g. training.precision=bf16")
+    p.add_argument("--against", default=None, metavar="DIR",
+                   help="a folder holding another build of chained_policy (pip install --target DIR WHEEL): steps/s of both, side by side")
+    p.add_argument("--against-set", action="append", metavar="KEY=VALUE", help="config override for the --against build only")
+    p.add_argument("--rounds", type=int, default=2, help="alternating rounds of the side-by-side measurement")
+    _add_json(p)
     p = b.add_parser("control", help="milliseconds per control step of each task's env, split into controller, physics and success test")
     p.add_argument("--tasks", nargs="+", default=None, help="default: every built task")
     p.add_argument("--steps", type=int, default=200)
@@ -150,6 +166,10 @@ def main(argv: list[str] | None = None) -> int:
         from harness import eval_cli
 
         return eval_cli.main(args)
+    if args.command == "bench" and args.bench_command == "train":
+        from harness import train_bench
+
+        return train_bench.main(args)
     if args.command == "bench" and args.bench_command == "control":
         from harness import task_cli
 

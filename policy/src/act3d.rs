@@ -7,6 +7,7 @@
 use tch::{nn, nn::Module, Device, Kind, Tensor};
 
 use crate::config::Config;
+use crate::laps::Laps;
 use crate::rng::Rng;
 
 /// Coarse tokens are at stride 8, fine tokens at stride 2 (MODEL.md, scene encoder 1).
@@ -334,6 +335,21 @@ pub struct Scene {
 }
 
 impl Scene {
+    /// The scene with its learned tokens replaced by detached copies that collect
+    /// gradients (leaves), and the (original, copy) pairs, so a benchmark can run the
+    /// backward pass of the heads and of the encoder separately.
+    pub fn detached(self) -> (Scene, Vec<(Tensor, Tensor)>) {
+        let leaf = |t: &Tensor| t.detach().set_requires_grad(t.requires_grad());
+        let (coarse, fine, proprio, instruction) = (leaf(&self.coarse), leaf(&self.fine), leaf(&self.proprio), leaf(&self.instruction));
+        let pairs = vec![
+            (self.coarse.shallow_clone(), coarse.shallow_clone()),
+            (self.fine.shallow_clone(), fine.shallow_clone()),
+            (self.proprio.shallow_clone(), proprio.shallow_clone()),
+            (self.instruction.shallow_clone(), instruction.shallow_clone()),
+        ];
+        (Scene { coarse, fine, proprio, instruction, ..self }, pairs)
+    }
+
     /// Context tokens [visual, proprio, instruction] with positions and mask.
     fn context(&self, visual: &Tensor, xyz: &Tensor, valid: &Tensor) -> (Tensor, Tensor, Tensor) {
         let l = self.instruction.size()[1];
@@ -513,6 +529,11 @@ impl Act3d {
     /// Encode a batch once per macro step: visual tokens with their lifted xyz, proprio and
     /// instruction tokens.
     pub fn encode(&self, obs: &ObservationBatch) -> Scene {
+        self.encode_laps(obs, &mut Laps::off())
+    }
+
+    /// `encode`, its parts timed.
+    pub fn encode_laps(&self, obs: &ObservationBatch, laps: &mut Laps) -> Scene {
         let s = obs.images.size();
         let (b, c, h, w) = (s[0], s[1], s[2], s[3]);
         assert_eq!(c, self.ncam, "camera count is checked before encoding");
@@ -521,7 +542,11 @@ impl Act3d {
         // in channels-last (segfault, reproduced in plain PyTorch).
         let images = obs.images.view([b * c, h, w, 3]).permute([0, 3, 1, 2]).contiguous().to_kind(Kind::Float) / 255.0;
         let images = (images - 0.5) / 0.25;
-        let (coarse, fine) = self.fpn.forward(&self.backbone.forward(&images)); // (B*C, F, h', w')
+        laps.lap("image normalisation");
+        let features = self.backbone.forward(&images);
+        laps.lap("backbone forward");
+        let (coarse, fine) = self.fpn.forward(&features); // (B*C, F, h', w')
+        laps.lap("FPN forward");
         let (xyz, valid) = unproject(&obs.depth.view([b * c, h, w]), &obs.intrinsics.view([b * c, 3, 3]), &obs.camera_to_world.view([b * c, 4, 4]));
         let tokens = |feat: Tensor, stride: i64| {
             let f = feat.size()[1];
@@ -531,9 +556,10 @@ impl Act3d {
         };
         let (coarse, coarse_xyz, coarse_valid) = tokens(coarse, COARSE_STRIDE);
         let (fine, fine_xyz, fine_valid) = tokens(fine, FINE_STRIDE);
+        laps.lap("unprojection + lifting + tokens");
         let proprio = obs.proprio.to_kind(Kind::Float);
         let proprio_tok = self.proprio2.forward(&self.proprio1.forward(&proprio).relu()).unsqueeze(1);
-        Scene {
+        let scene = Scene {
             coarse,
             coarse_xyz,
             coarse_valid,
@@ -544,7 +570,9 @@ impl Act3d {
             proprio_xyz: proprio.narrow(1, 0, 3).unsqueeze(1),
             instruction: self.instruction.forward(&obs.instruction.to_kind(Kind::Float)),
             instruction_mask: obs.instruction_mask.shallow_clone(),
-        }
+        };
+        laps.lap("proprio + instruction tokens");
+        scene
     }
 
     fn stage(&self, i: usize, scene: &Scene, ghosts: &Tensor, centre: Option<&Tensor>) -> (Tensor, Tensor) {
@@ -567,20 +595,28 @@ impl Act3d {
     /// Training losses against target keyposes (B, 8). Stage 1 samples the workspace box;
     /// stages 2-3 sample balls centred near the ground truth. We jitter the centre by up to
     /// half the ball radius so the target is not always the centre of its ball.
-    pub fn losses(&self, rng: &mut Rng, scene: &Scene, target: &Tensor, ws: &Workspace, points: [i64; 3], rotation_weight: f64, gripper_weight: f64) -> KeyposeLosses {
+    #[allow(clippy::too_many_arguments)]
+    pub fn losses(&self, rng: &mut Rng, scene: &Scene, target: &Tensor, ws: &Workspace, points: [i64; 3], rotation_weight: f64, gripper_weight: f64, laps: &mut Laps) -> KeyposeLosses {
+        const STAGES: [&str; 3] = ["ghost stage 1 attention", "ghost stage 2 fine tokens + attention", "ghost stage 3 fine tokens + attention"];
         let b = target.size()[0];
         let device = target.device();
         let target = target.to_kind(Kind::Float);
         let gt = target.narrow(1, 0, 3);
         let g1 = sample_box(rng, b, points[0], ws, device);
+        laps.lap("ghost-point sampling");
         let (s1, _) = self.stage(0, scene, &g1, None);
+        laps.lap(STAGES[0]);
         let mut ce = vec![ghost_cross_entropy(&s1, &g1, &gt, self.label_temperatures[0])];
+        laps.lap("losses");
         let mut query = None;
         for (i, radius) in self.ball_radii.iter().enumerate() {
             let centre = sample_ball(rng, &gt, 1, radius / 2.0).squeeze_dim(1);
             let ghosts = sample_ball(rng, &centre, points[i + 1], *radius);
+            laps.lap("ghost-point sampling");
             let (s, q) = self.stage(i + 1, scene, &ghosts, Some(&centre));
+            laps.lap(STAGES[i + 1]);
             ce.push(ghost_cross_entropy(&s, &ghosts, &gt, self.label_temperatures[i + 1]));
+            laps.lap("losses");
             query = Some(q);
         }
         let (quat, grip_logit) = self.rotation_gripper(&query.expect("two fine stages"));
@@ -588,6 +624,7 @@ impl Act3d {
         let gripper = grip_logit.binary_cross_entropy_with_logits::<Tensor>(&target.select(1, 7), None, None, tch::Reduction::Mean);
         let total = &ce[0] + &ce[1] + &ce[2] + &rotation * rotation_weight + &gripper * gripper_weight;
         let [c0, c1, c2]: [Tensor; 3] = ce.try_into().expect("three stages");
+        laps.lap("rotation + gripper head + losses");
         KeyposeLosses { ghost: [c0, c1, c2], rotation, gripper, total }
     }
 

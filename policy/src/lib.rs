@@ -16,6 +16,7 @@ pub mod denoiser;
 pub mod diffusion;
 pub mod error;
 pub mod geometry;
+pub mod laps;
 pub mod policy;
 pub mod probe;
 pub mod rng;

@@ -316,6 +316,32 @@ fn train<'py>(
     }
 }
 
+/// Time training steps of a config on demo folders, writing nothing (`harness bench
+/// train`): steps/s over `steps` plain steps after `warmup`, then the median time of each
+/// part of a step over `split_steps` more. `threads` sets libtorch's intra-op threads first.
+#[pyfunction]
+#[pyo3(signature = (config, demos, steps = 20, warmup = 3, split_steps = 5, threads = None))]
+fn bench_train<'py>(
+    py: Python<'py>,
+    config: &Bound<'py, PyAny>,
+    demos: Vec<std::path::PathBuf>,
+    steps: i64,
+    warmup: i64,
+    split_steps: i64,
+    threads: Option<i32>,
+) -> PyResult<Bound<'py, PyAny>> {
+    let cfg = config_arg(config)?;
+    if let Some(t) = threads {
+        if !(1..=1024).contains(&t) {
+            return Err(PyValueError::new_err(format!("threads: must be between 1 and 1024, got {t}")));
+        }
+        tch::set_num_threads(t);
+    }
+    let result = py.detach(|| crate::train::bench(&cfg, &demos, steps, warmup, split_steps));
+    let r = result.map_err(policy_error)?;
+    json_to_py(py, &serde_json::to_string(&r).expect("bench serialises"))
+}
+
 fn dict_item<'py>(obs: &Bound<'py, PyDict>, key: &str) -> PyResult<Bound<'py, PyAny>> {
     obs.get_item(key)?.ok_or_else(|| {
         PyValueError::new_err(format!(
@@ -526,6 +552,7 @@ fn chained_policy(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(default_config, m)?)?;
     m.add_function(wrap_pyfunction!(validate_config, m)?)?;
     m.add_function(wrap_pyfunction!(train, m)?)?;
+    m.add_function(wrap_pyfunction!(bench_train, m)?)?;
     m.add_function(wrap_pyfunction!(open_loop_errors, m)?)?;
     m.add_class::<PyPolicy>()?;
     Ok(())

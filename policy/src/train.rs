@@ -15,6 +15,7 @@ use crate::checkpoint::{self, CheckpointMeta, DataInfo};
 use crate::config::Config;
 use crate::dataset::{self, Sample};
 use crate::error::PolicyError;
+use crate::laps::Laps;
 use crate::policy::{batch, Observation, Policy};
 use crate::rng::Rng;
 
@@ -242,30 +243,44 @@ pub fn batch_indices(seed: u64, step: i64, batch_size: usize, n: usize) -> Vec<u
     out
 }
 
-/// Train `cfg` on the demo folders into `out_dir`.
-pub fn train(
-    cfg: &Config,
-    folders: &[PathBuf],
-    out_dir: &Path,
-    options: &TrainOptions,
-    progress: &mut dyn FnMut(&Progress) -> Result<(), String>,
-) -> Result<TrainSummary, PolicyError> {
-    cfg.validate()?;
-    let segment_length = cfg.diffuser.as_ref().map_or(dataset::SEGMENT_LENGTH, |d| d.segment_length as usize);
-    let (samples, info) = load_samples(folders, segment_length)?;
-    let observations = samples.iter().map(|s| Observation::from_sample(s, cfg)).collect::<Result<Vec<_>, _>>()?;
-    for (o, s) in observations.iter().zip(&samples) {
-        o.validate(cfg).map_err(|e| PolicyError::Input(format!("{} (step {}): {e}", s.episode, s.start)))?;
-    }
-    let workspace = workspace_of(&samples).ok_or_else(|| PolicyError::Input("dataset: no samples".into()))?;
-    // every sample's target keypose (N, 8) and segment (N, S, 8), built once; batches index them
-    let keyposes: Vec<f32> = samples.iter().flat_map(|s| s.keypose.map(|v| v as f32)).collect();
-    let keyposes = Tensor::from_slice(&keyposes).view([samples.len() as i64, 8]);
-    let segments: Vec<f32> = samples.iter().flat_map(|s| s.segment.iter().flat_map(|p| p.map(|v| v as f32))).collect();
-    let segments = Tensor::from_slice(&segments).view([samples.len() as i64, segment_length as i64, 8]);
+/// What the steps of one training run read, built once from the demo samples: the
+/// observations, each sample's target keypose (N, 8) and segment (N, S, 8); batches index them.
+pub struct TrainSet {
+    observations: Vec<Observation>,
+    keyposes: Tensor,
+    segments: Tensor,
+    pub workspace: Workspace,
+}
 
-    // Resume or start.
-    let mut policy = Policy::untrained(cfg.clone(), workspace, crate::policy::default_device())?;
+impl TrainSet {
+    pub fn load(cfg: &Config, folders: &[PathBuf]) -> Result<(TrainSet, DataInfo), PolicyError> {
+        let segment_length = cfg.diffuser.as_ref().map_or(dataset::SEGMENT_LENGTH, |d| d.segment_length as usize);
+        let (samples, info) = load_samples(folders, segment_length)?;
+        let observations = samples.iter().map(|s| Observation::from_sample(s, cfg)).collect::<Result<Vec<_>, _>>()?;
+        for (o, s) in observations.iter().zip(&samples) {
+            o.validate(cfg).map_err(|e| PolicyError::Input(format!("{} (step {}): {e}", s.episode, s.start)))?;
+        }
+        let workspace = workspace_of(&samples).ok_or_else(|| PolicyError::Input("dataset: no samples".into()))?;
+        let keyposes: Vec<f32> = samples.iter().flat_map(|s| s.keypose.map(|v| v as f32)).collect();
+        let keyposes = Tensor::from_slice(&keyposes).view([samples.len() as i64, 8]);
+        let segments: Vec<f32> = samples.iter().flat_map(|s| s.segment.iter().flat_map(|p| p.map(|v| v as f32))).collect();
+        let segments = Tensor::from_slice(&segments).view([samples.len() as i64, segment_length as i64, 8]);
+        Ok((TrainSet { observations, keyposes, segments, workspace }, info))
+    }
+
+    pub fn len(&self) -> usize {
+        self.observations.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.observations.is_empty()
+    }
+}
+
+/// A freshly initialised policy for training `cfg`: with the pretrained backbone if the
+/// config names one, frozen if it says so.
+fn initial_policy(cfg: &Config, workspace: Workspace) -> Result<Policy, PolicyError> {
+    let policy = Policy::untrained(cfg.clone(), workspace, crate::policy::default_device())?;
     if let Some(path) = &cfg.backbone.weights {
         load_backbone(&policy.vs, Path::new(path))?;
     }
@@ -276,6 +291,193 @@ pub fn train(
             }
         }
     }
+    Ok(policy)
+}
+
+/// Eq. 7's schedule: keypose terms alone, then the diffusion term joins (conditioned on
+/// predicted keyposes); a method without a keypose head trains the diffuser throughout, and
+/// a run that starts from a keypose checkpoint skips the keypose-only phase.
+fn keypose_only_steps(cfg: &Config, from_keypose_checkpoint: bool) -> i64 {
+    match &cfg.diffuser {
+        Some(d) if cfg.has_keypose_head() && cfg.has_diffuser() && !from_keypose_checkpoint => d.keypose_steps,
+        _ => 0,
+    }
+}
+
+/// One training step after another over a `TrainSet`.
+struct Trainer<'a> {
+    cfg: &'a Config,
+    policy: &'a Policy,
+    opt: &'a mut AdamW,
+    set: &'a TrainSet,
+    keypose_only_steps: i64,
+}
+
+impl Trainer<'_> {
+    /// Step `step` (0-based): the batch, the losses of Eq. 7, backward, AdamW. Returns the
+    /// loss terms (last: "total"). With `split_backward` (benchmarks only) the backward pass
+    /// runs part by part through detached copies of the encoder's outputs, so `laps` can
+    /// time each part's backward; the gradients are the same.
+    fn step(&mut self, step: i64, laps: &mut Laps, split_backward: bool) -> Result<Vec<(&'static str, Tensor)>, PolicyError> {
+        let (cfg, policy, set) = (self.cfg, self.policy, self.set);
+        let workspace = set.workspace;
+        let device = policy.vs.device();
+        let idx = batch_indices(cfg.training.seed, step, cfg.training.batch_size as usize, set.len());
+        let refs: Vec<&Observation> = idx.iter().map(|&i| &set.observations[i]).collect();
+        let obs = batch(&refs, device);
+        let idx_t = Tensor::from_slice(&idx.iter().map(|&i| i as i64).collect::<Vec<_>>());
+        let target = set.keyposes.index_select(0, &idx_t).to_device(device);
+        let seg = set.segments.index_select(0, &idx_t).to_device(device);
+        laps.lap("data assembly");
+        let mut rng = Rng::new(cfg.training.seed, step as u64);
+        let encoded = policy.model.encode_laps(&obs, laps);
+        let (scene, leaves) = if split_backward { encoded.detached() } else { (encoded, Vec::new()) };
+        let mut parts: Vec<(&'static str, Tensor)> = Vec::new();
+        let mut loss = Tensor::zeros([], (tch::Kind::Float, device));
+        let mut backward_parts: Vec<(&'static str, Tensor)> = Vec::new();
+        let mut predicted_keypose = None;
+        if cfg.has_keypose_head() {
+            let l = policy.model.losses(&mut rng, &scene, &target, &workspace, cfg.ghost.train_points, cfg.training.rotation_weight, cfg.training.gripper_weight, laps);
+            loss = loss + &l.total;
+            backward_parts.push(("keypose head backward", l.total.shallow_clone()));
+            let [g1, g2, g3] = l.ghost;
+            parts.extend([("ghost_1", g1), ("ghost_2", g2), ("ghost_3", g3), ("rotation", l.rotation), ("gripper", l.gripper)]);
+        }
+        if let (Some(d), Some(dcfg)) = (&policy.diffuser, &cfg.diffuser) {
+            if step >= self.keypose_only_steps {
+                if cfg.has_keypose_head() {
+                    // condition on the keypose head's own prediction so the diffuser learns
+                    // to recover from keypose errors
+                    let mut t = crate::act3d::KeyposeTimings::default();
+                    let k = tch::no_grad(|| {
+                        let p = policy.model.predict(&mut rng, &scene, &workspace, cfg.ghost.train_points, &mut t);
+                        Tensor::cat(&[p.position, p.quaternion, p.gripper.unsqueeze(1)], 1)
+                    });
+                    predicted_keypose = Some(k);
+                    laps.lap("keypose prediction for the denoiser (no grad)");
+                }
+                let ctx = d.context(&scene, predicted_keypose.as_ref(), &workspace);
+                let (mse, grip) = d.loss(&mut rng, &ctx, &seg, &workspace, cfg.method == "act3d_regression");
+                let term = &mse * dcfg.diffusion_weight + &grip * dcfg.gripper_weight;
+                loss = loss + &term;
+                backward_parts.push(("denoiser backward", term));
+                parts.extend([("diffusion", mse), ("segment_gripper", grip)]);
+                laps.lap("denoiser forward + loss");
+            }
+        }
+        parts.push(("total", loss.shallow_clone()));
+        let total = loss.double_value(&[]);
+        if !total.is_finite() {
+            return Err(PolicyError::Stopped(format!("loss is {total} at step {step}; lower training.learning_rate")));
+        }
+        laps.lap("losses");
+        self.opt.zero_grad();
+        if split_backward {
+            for (part, term) in backward_parts {
+                term.f_backward()?;
+                laps.lap(part);
+            }
+            // the encoder's backward: its outputs times the gradients that reached their copies
+            let mut surrogate = Tensor::zeros([], (tch::Kind::Float, device));
+            for (out, leaf) in &leaves {
+                let g = leaf.grad();
+                if g.defined() {
+                    surrogate = surrogate + (out * g).sum(tch::Kind::Float);
+                }
+            }
+            if surrogate.requires_grad() {
+                surrogate.f_backward()?;
+            }
+            laps.lap("backbone + FPN + tokens backward");
+        } else {
+            loss.f_backward()?;
+            laps.lap("backward");
+        }
+        self.opt.step();
+        laps.lap("optimizer step");
+        Ok(parts)
+    }
+}
+
+/// What `harness bench train` measures: steps/s over plain training steps and, from a few
+/// more steps with the backward pass split, the time of each part of one step.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct TrainBench {
+    pub steps: i64,
+    pub warmup_steps: i64,
+    pub seconds: f64,
+    pub steps_per_s: f64,
+    pub samples: usize,
+    pub threads: i32,
+    /// Median seconds per part over the split steps, in the order the parts ran.
+    pub split_s: Vec<(String, f64)>,
+    pub split_steps: i64,
+    pub last_losses: BTreeMap<String, f64>,
+}
+
+/// Time training steps of `cfg` on the demo folders, writing nothing: `warmup` steps, then
+/// `steps` timed steps, then `split_steps` steps with each part timed.
+pub fn bench(cfg: &Config, folders: &[PathBuf], steps: i64, warmup: i64, split_steps: i64) -> Result<TrainBench, PolicyError> {
+    cfg.validate()?;
+    if steps <= 0 || warmup < 0 || split_steps < 0 {
+        return Err(PolicyError::Input(format!("bench train: steps must be positive and warmup, split steps >= 0, got {steps}, {warmup}, {split_steps}")));
+    }
+    let (set, _) = TrainSet::load(cfg, folders)?;
+    let policy = initial_policy(cfg, set.workspace)?;
+    let mut opt = AdamW::new(&policy.vs, cfg.training.learning_rate, cfg.training.weight_decay);
+    // the diffuser trains from the first step, as after `--init-from` in the sweep
+    let mut trainer = Trainer { cfg, policy: &policy, opt: &mut opt, set: &set, keypose_only_steps: 0 };
+    for step in 0..warmup {
+        trainer.step(step, &mut Laps::off(), false)?;
+    }
+    let t0 = Instant::now();
+    let mut parts = Vec::new();
+    for step in warmup..warmup + steps {
+        parts = trainer.step(step, &mut Laps::off(), false)?;
+    }
+    let seconds = t0.elapsed().as_secs_f64();
+    let mut per_part: Vec<(&'static str, Vec<f64>)> = Vec::new();
+    for step in warmup + steps..warmup + steps + split_steps {
+        let mut laps = Laps::on();
+        trainer.step(step, &mut laps, true)?;
+        for (p, s) in laps.parts {
+            match per_part.iter_mut().find(|(q, _)| *q == p) {
+                Some((_, v)) => v.push(s),
+                None => per_part.push((p, vec![s])),
+            }
+        }
+    }
+    let median = |v: &mut Vec<f64>| {
+        v.sort_by(|a, b| a.total_cmp(b));
+        v[v.len() / 2]
+    };
+    Ok(TrainBench {
+        steps,
+        warmup_steps: warmup,
+        seconds,
+        steps_per_s: steps as f64 / seconds,
+        samples: set.len(),
+        threads: tch::get_num_threads(),
+        split_s: per_part.into_iter().map(|(p, mut v)| (p.to_string(), median(&mut v))).collect(),
+        split_steps,
+        last_losses: parts.iter().map(|(k, v)| (k.to_string(), v.double_value(&[]))).collect(),
+    })
+}
+
+/// Train `cfg` on the demo folders into `out_dir`.
+pub fn train(
+    cfg: &Config,
+    folders: &[PathBuf],
+    out_dir: &Path,
+    options: &TrainOptions,
+    progress: &mut dyn FnMut(&Progress) -> Result<(), String>,
+) -> Result<TrainSummary, PolicyError> {
+    cfg.validate()?;
+    let (set, info) = TrainSet::load(cfg, folders)?;
+    let workspace = set.workspace;
+
+    // Resume or start.
+    let mut policy = initial_policy(cfg, workspace)?;
     let mut init_from = None;
     if let Some(dir) = &options.init_from {
         init_from = Some(init_from_keypose_checkpoint(&mut policy, dir, cfg, &info)?);
@@ -316,8 +518,6 @@ pub fn train(
     let log_path = out_dir.join("train_log.jsonl");
 
     let t0 = Instant::now();
-    let n = samples.len();
-    let bsz = cfg.training.batch_size as usize;
     let end = options.stop_after.map_or(cfg.training.steps, |s| s.min(cfg.training.steps));
     let mut last = BTreeMap::new();
     let mut meta = CheckpointMeta {
@@ -333,62 +533,16 @@ pub fn train(
     };
     // Eq. 7's schedule: keypose terms alone, then the diffusion term joins (conditioned on
     // predicted keyposes); a method without a keypose head trains the diffuser throughout.
-    let keypose_only_steps = match (&cfg.diffuser, cfg.has_keypose_head(), &init_from) {
-        (Some(d), true, None) if cfg.has_diffuser() => d.keypose_steps,
-        _ => 0,
-    };
-    let regression = cfg.method == "act3d_regression";
+    let keypose_only_steps = keypose_only_steps(cfg, init_from.is_some());
     let save = |meta: &mut CheckpointMeta, policy: &Policy, opt: &AdamW| {
         checkpoint::save(out_dir, meta, |w, o| {
             policy.vs.save(w)?;
             opt.save(o)
         })
     };
+    let mut trainer = Trainer { cfg, policy: &policy, opt: &mut opt, set: &set, keypose_only_steps };
     for step in start_step..end {
-        let idx = batch_indices(cfg.training.seed, step, bsz, n);
-        let refs: Vec<&Observation> = idx.iter().map(|&i| &observations[i]).collect();
-        let obs = batch(&refs, policy.vs.device());
-        let idx_t = Tensor::from_slice(&idx.iter().map(|&i| i as i64).collect::<Vec<_>>());
-        let target = keyposes.index_select(0, &idx_t).to_device(policy.vs.device());
-        let mut rng = Rng::new(cfg.training.seed, step as u64);
-        let scene = policy.model.encode(&obs);
-        let mut parts: Vec<(&str, Tensor)> = Vec::new();
-        let mut loss = Tensor::zeros([], (tch::Kind::Float, policy.vs.device()));
-        let mut predicted_keypose = None;
-        if cfg.has_keypose_head() {
-            let l = policy.model.losses(&mut rng, &scene, &target, &workspace, cfg.ghost.train_points, cfg.training.rotation_weight, cfg.training.gripper_weight);
-            loss = loss + &l.total;
-            let [g1, g2, g3] = l.ghost;
-            parts.extend([("ghost_1", g1), ("ghost_2", g2), ("ghost_3", g3), ("rotation", l.rotation), ("gripper", l.gripper)]);
-        }
-        if let (Some(d), Some(dcfg)) = (&policy.diffuser, &cfg.diffuser) {
-            if step >= keypose_only_steps {
-                if cfg.has_keypose_head() {
-                    // condition on the keypose head's own prediction so the diffuser learns
-                    // to recover from keypose errors
-                    let mut t = crate::act3d::KeyposeTimings::default();
-                    let k = tch::no_grad(|| {
-                        let p = policy.model.predict(&mut rng, &scene, &workspace, cfg.ghost.train_points, &mut t);
-                        Tensor::cat(&[p.position, p.quaternion, p.gripper.unsqueeze(1)], 1)
-                    });
-                    predicted_keypose = Some(k);
-                }
-                let seg = segments.index_select(0, &idx_t).to_device(policy.vs.device());
-                let ctx = d.context(&scene, predicted_keypose.as_ref(), &workspace);
-                let (mse, grip) = d.loss(&mut rng, &ctx, &seg, &workspace, regression);
-                loss = loss + &mse * dcfg.diffusion_weight + &grip * dcfg.gripper_weight;
-                parts.extend([("diffusion", mse), ("segment_gripper", grip)]);
-            }
-        }
-        parts.push(("total", loss.shallow_clone()));
-        let l_total = loss;
-        let total = l_total.double_value(&[]);
-        if !total.is_finite() {
-            return Err(PolicyError::Stopped(format!("loss is {total} at step {step}; lower training.learning_rate")));
-        }
-        opt.zero_grad();
-        l_total.f_backward()?;
-        opt.step();
+        let parts = trainer.step(step, &mut Laps::off(), false)?;
         let done = step + 1;
         let is_log = done % cfg.training.log_every == 0 || done == end;
         let is_ckpt = done % cfg.training.checkpoint_every == 0 || done == end;
@@ -398,7 +552,7 @@ pub fn train(
         if is_ckpt {
             meta.steps_done = done;
             meta.last_losses = Some(last.clone());
-            save(&mut meta, &policy, &opt)?;
+            save(&mut meta, trainer.policy, trainer.opt)?;
         }
         if is_log {
             let report = Progress { step: done, steps: cfg.training.steps, losses: last.clone(), seconds: t0.elapsed().as_secs_f64(), checkpoint: is_ckpt };
@@ -409,7 +563,7 @@ pub fn train(
                 if !is_ckpt {
                     meta.steps_done = done;
                     meta.last_losses = Some(last.clone());
-                    save(&mut meta, &policy, &opt)?;
+                    save(&mut meta, trainer.policy, trainer.opt)?;
                 }
                 return Err(PolicyError::Stopped(format!("{why} (checkpoint saved at step {done})")));
             }
@@ -419,7 +573,7 @@ pub fn train(
         out_dir: out_dir.display().to_string(),
         steps_done: end.max(start_step),
         resumed_from: start_step,
-        samples: n,
+        samples: set.len(),
         episodes: info.episodes,
         data_hash: info.hash,
         seconds: t0.elapsed().as_secs_f64(),
