@@ -459,9 +459,24 @@ def run_job(job: Job) -> dict:
     return info
 
 
-def _worker(job: Job):
+def threads_for(ready: int, running: int, threads_alone: int | None) -> int | None:
+    """libtorch threads for the next job to start, given how many jobs are ready (it among
+    them) and running: every core's thread when it starts alone with no other job ready
+    (no job can become ready before a running one ends, so it stays alone until it ends),
+    else None: the per-worker share of OMP_NUM_THREADS."""
+    return threads_alone if running == 0 and ready == 1 else None
+
+
+def _worker(job: Job, threads: int | None = None):
     try:
-        return job.name, True, run_job(job)
+        if threads:
+            import torch
+
+            torch.set_num_threads(threads)  # this process runs this one job (a fresh process per job)
+        info = run_job(job)
+        if threads:
+            info["threads"] = threads
+        return job.name, True, info
     except BaseException as e:  # noqa: BLE001 - reported, the sweep goes on
         return job.name, False, {"error": f"{type(e).__name__}: {e}", "trace": traceback.format_exc(limit=4)[-1500:]}
 
@@ -476,6 +491,7 @@ class PoolJobs:
 
     def __init__(self, workers: int):
         self.slots = workers
+        self.threads_alone = os.cpu_count() or 1
         self.pool = mp.get_context("spawn").Pool(workers, maxtasksperchild=1)
 
     def __enter__(self):
@@ -484,8 +500,8 @@ class PoolJobs:
     def __exit__(self, *exc):
         self.pool.terminate()
 
-    def submit(self, job: Job):
-        return self.pool.apply_async(_worker, (job,))
+    def submit(self, job: Job, threads: int | None = None):
+        return self.pool.apply_async(_worker, (job, threads))
 
     def finished(self, running: dict) -> list[tuple[str, bool, dict]]:
         return [r.get() for name, r in list(running.items()) if r.ready()]
@@ -510,6 +526,7 @@ class RayJobs:
         else:
             ray.init(num_cpus=spec.workers, include_dashboard=False, log_to_driver=False)
         self.slots = max(1, int(ray.cluster_resources().get("CPU", spec.workers)))
+        self.threads_alone = None  # a Ray task holds one CPU of its node, alone or not
         self.remote = ray.remote(num_cpus=1, max_calls=1, max_retries=0)(_ray_worker)
         self.cwd = os.getcwd()  # job paths are relative to the driver's folder
         self.shard_of = {}
@@ -520,7 +537,7 @@ class RayJobs:
     def __exit__(self, *exc):
         self.ray.shutdown()
 
-    def submit(self, job: Job):
+    def submit(self, job: Job, threads: int | None = None):
         if job.kind == "eval":
             shard = self.shards / (job.name.replace(" ", "__").replace("/", "_") + ".sqlite")
             self.shard_of[job.name] = shard
@@ -587,6 +604,7 @@ def run(spec: Spec | Ablation, progress: bool = True, log=None, backend: str = "
     jobs_runner = RayJobs(spec, address) if backend == "ray" else PoolJobs(spec.workers)
     with jobs_runner:
         while len(state) < len(jobs):
+            ready = []
             for j in jobs:
                 if j.name in state or j.name in running:
                     continue
@@ -598,9 +616,11 @@ def run(spec: Spec | Ablation, progress: bool = True, log=None, backend: str = "
                         f.write(json.dumps({"job": j.name, "ok": False, "skipped": "a job it needs failed",
                                             "at": round(time.time(), 1)}) + "\n")
                     continue
-                if all(d == "ok" for d in deps) and len(running) < jobs_runner.slots:
-                    running[j.name] = jobs_runner.submit(j)
-                    clock.started(j.name)
+                if all(d == "ok" for d in deps):
+                    ready.append(j)
+            for j in ready[:max(0, jobs_runner.slots - len(running))]:
+                running[j.name] = jobs_runner.submit(j, threads=threads_for(len(ready), len(running), jobs_runner.threads_alone))
+                clock.started(j.name)
             for name, ok, info in jobs_runner.finished(running):
                 del running[name]
                 note(name, ok, info)

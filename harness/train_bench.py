@@ -122,8 +122,11 @@ def main(args) -> int:
         overrides = parse_overrides(args.set)
         cfg = config_for(args.preset, args.method, args.batch_size, overrides)
         demos = bench_demos(args.task, args.demos)
-    except (ValueError, SystemExit) as e:
+    except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
+        return 2
+    except SystemExit as e:  # demo_folders: its message says what to record
+        print(e, file=sys.stderr)
         return 2
     try:
         r = cp.bench_train(cfg, demos, steps=args.steps, warmup=args.warmup, split_steps=args.split_steps, threads=args.threads)

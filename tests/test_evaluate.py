@@ -251,3 +251,12 @@ def test_wall_time_of_a_resumed_sweep_sums_its_runs_to_their_last_finished_jobs(
     assert sweep.format_wall(w) == "1 h 15 min over 3 runs of the resumed sweep, each to its last finished job; runs at commits aaa, bbb"
     assert sweep.format_wall({"seconds": 75.0, "runs": 1, "commits": ["aaa"]}) == "1 min 15 s"
     assert sweep.wall_time(tmp_path / "nothing") is None
+
+
+def test_a_job_that_starts_alone_gets_every_core_and_parallel_jobs_one_share_each():
+    from harness.sweep import threads_for
+
+    assert threads_for(ready=1, running=0, threads_alone=2) == 2
+    assert threads_for(ready=2, running=0, threads_alone=2) is None  # its neighbour starts beside it
+    assert threads_for(ready=1, running=1, threads_alone=2) is None  # another job is running
+    assert threads_for(ready=1, running=0, threads_alone=None) is None  # Ray: one CPU per task

@@ -196,3 +196,24 @@ def test_every_trajectory_method_trains_jointly_and_returns_segments(demo_dir, t
     assert seg.shape == (50, 8) and np.all(np.isfinite(seg))
     assert np.allclose(np.linalg.norm(seg[:, 3:7], axis=1), 1.0, atol=1e-6)
     assert a["timings"]["denoising_s"] > 0
+
+
+def test_bench_train_reports_steps_per_second_and_the_split_of_a_step(demo_dir):
+    r = run("bench", "train", "--preset", "smoke", "--method", "chained_diffuser", "--demos", str(demo_dir), "--steps", "2",
+            "--warmup", "1", "--split-steps", "1", "--threads", "1", "--json")
+    assert r.returncode == 0, r.stderr[-3000:]
+    b = json.loads(r.stdout)
+    assert b["steps_per_s"] > 0 and b["threads"] == 1 and b["batch_size"] == 2
+    parts = b["split_ms"]
+    for part in ("data assembly", "backbone forward", "ghost stage 1 attention", "ghost stage 3 fine tokens + attention",
+                 "keypose prediction for the denoiser (no grad)", "denoiser forward + loss", "keypose head backward",
+                 "denoiser backward", "backbone + FPN + tokens backward", "optimizer step"):
+        assert parts.get(part, 0) > 0, (part, parts)
+    assert np.isfinite(b["last_losses"]["total"]) and "diffusion" in b["last_losses"]
+    # the side-by-side probe: chained_policy.train's own pace, in a fresh process
+    from harness.train_bench import speed_of
+
+    s = speed_of(None, "smoke", "act3d_planner", [str(demo_dir)], steps=2, warmup=1, threads=1, batch_size=None, overrides={})
+    assert s["steps_per_s"] > 0 and s["threads"] == 1
+    r = run("bench", "train", "--preset", "smoke", "--demos", str(demo_dir), "--set", "training.no_such_key=1")
+    assert r.returncode == 2 and "no_such_key" in r.stderr

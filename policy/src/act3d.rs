@@ -245,12 +245,21 @@ impl Backbone {
     }
 }
 
-/// Feature pyramid: coarse (stride 8) and fine (stride 2) maps of width F.
+/// Feature pyramid: coarse (stride 8) and fine (stride 2) maps of width F. The fine map is
+/// per pixel, fine_out(lateral_0(s2) + nearest_up(p4)) with 1x1 convolutions, and the ghost
+/// stages read it at a few hundred tokens out of thousands, so it is computed at those
+/// tokens only (`fine_at`): the same numbers as the whole map, at a fraction of its cost.
 #[derive(Debug)]
 struct Fpn {
     lateral: [nn::Conv2D; 3],
     coarse_out: nn::Conv2D,
     fine_out: nn::Conv2D,
+}
+
+/// A 1x1 convolution applied to token rows (..., Cin) -> (..., Cout).
+fn pointwise(conv: &nn::Conv2D, x: &Tensor) -> Tensor {
+    let w = conv.ws.flatten(1, -1); // (Cout, Cin)
+    x.linear(&w, conv.bs.as_ref())
 }
 
 impl Fpn {
@@ -261,15 +270,26 @@ impl Fpn {
         Fpn { lateral, coarse_out: nn::conv2d(&p / "coarse_out", dim, dim, 3, three), fine_out: one(&p / "fine_out", dim) }
     }
 
+    /// The coarse map (N, F, h/8, w/8) and p4 (N, F, h/4, w/4), the stride-4 level that
+    /// the fine tokens upsample.
     fn forward(&self, f: &[Tensor; 3]) -> (Tensor, Tensor) {
-        let up = |t: &Tensor, like: &Tensor| {
-            let s = like.size();
-            t.upsample_nearest2d([s[2], s[3]], None, None)
-        };
         let p8 = self.lateral[2].forward(&f[2]);
-        let p4 = self.lateral[1].forward(&f[1]) + up(&p8, &f[1]);
-        let p2 = self.lateral[0].forward(&f[0]) + up(&p4, &f[0]);
-        (self.coarse_out.forward(&p8), self.fine_out.forward(&p2))
+        let s = f[1].size();
+        let p4 = self.lateral[1].forward(&f[1]) + p8.upsample_nearest2d([s[2], s[3]], None, None);
+        (self.coarse_out.forward(&p8), p4)
+    }
+
+    /// Fine features (B, k, F) from the stride-2 backbone features (B, k, c2) of k tokens
+    /// and the p4 features (B, k, F) of the tokens' stride-4 parents.
+    fn fine_at(&self, s2: &Tensor, p4: &Tensor) -> Tensor {
+        pointwise(&self.fine_out, &(pointwise(&self.lateral[0], s2) + p4))
+    }
+
+    /// The whole fine map (N, F, h/2, w/2), as the plain FPN computes it (tests).
+    #[cfg(test)]
+    fn fine_map(&self, s2: &Tensor, p4: &Tensor) -> Tensor {
+        let s = s2.size();
+        self.fine_out.forward(&(self.lateral[0].forward(s2) + p4.upsample_nearest2d([s[2], s[3]], None, None)))
     }
 }
 
@@ -320,14 +340,63 @@ pub fn lift(xyz: &Tensor, valid: &Tensor, stride: i64) -> (Tensor, Tensor) {
     (mean.permute([0, 2, 3, 1]), count.squeeze_dim(1).gt(0.0))
 }
 
+/// Where each coarse and fine token is in the world (the mean of its valid pixels) and
+/// whether any depth return backs it. A function of depth, intrinsics and camera pose
+/// only, so training computes it once per sample (`TrainSet`), inference once per call.
+pub struct LiftedPoints {
+    pub coarse_xyz: Tensor,   // (B, Nc, 3)
+    pub coarse_valid: Tensor, // (B, Nc) bool
+    pub fine_xyz: Tensor,     // (B, Nf, 3)
+    pub fine_valid: Tensor,   // (B, Nf) bool
+}
+
+impl LiftedPoints {
+    /// Lift a batch: depth (B, C, H, W), intrinsics (B, C, 3, 3), camera_to_world (B, C, 4, 4).
+    pub fn of(depth: &Tensor, intrinsics: &Tensor, camera_to_world: &Tensor) -> LiftedPoints {
+        let s = depth.size();
+        let (b, c, h, w) = (s[0], s[1], s[2], s[3]);
+        let (xyz, valid) = unproject(&depth.view([b * c, h, w]), &intrinsics.view([b * c, 3, 3]), &camera_to_world.view([b * c, 4, 4]));
+        let tokens = |stride: i64| {
+            let (lx, lv) = lift(&xyz, &valid, stride);
+            let n = c * (h / stride) * (w / stride);
+            (lx.reshape([b, n, 3]), lv.reshape([b, n]))
+        };
+        let (coarse_xyz, coarse_valid) = tokens(COARSE_STRIDE);
+        let (fine_xyz, fine_valid) = tokens(FINE_STRIDE);
+        LiftedPoints { coarse_xyz, coarse_valid, fine_xyz, fine_valid }
+    }
+
+    /// The rows `idx` (a batch of samples out of a cached set).
+    pub fn index_select(&self, idx: &Tensor) -> LiftedPoints {
+        let pick = |t: &Tensor| t.index_select(0, idx);
+        LiftedPoints { coarse_xyz: pick(&self.coarse_xyz), coarse_valid: pick(&self.coarse_valid), fine_xyz: pick(&self.fine_xyz), fine_valid: pick(&self.fine_valid) }
+    }
+
+    /// Rows of several batches, in order.
+    pub fn cat(parts: &[LiftedPoints]) -> LiftedPoints {
+        let cat = |f: &dyn Fn(&LiftedPoints) -> &Tensor| Tensor::cat(&parts.iter().map(f).collect::<Vec<_>>(), 0);
+        LiftedPoints { coarse_xyz: cat(&|p| &p.coarse_xyz), coarse_valid: cat(&|p| &p.coarse_valid), fine_xyz: cat(&|p| &p.fine_xyz), fine_valid: cat(&|p| &p.fine_valid) }
+    }
+
+    pub fn to_device(&self, device: Device) -> LiftedPoints {
+        let d = |t: &Tensor| t.to_device(device);
+        LiftedPoints { coarse_xyz: d(&self.coarse_xyz), coarse_valid: d(&self.coarse_valid), fine_xyz: d(&self.fine_xyz), fine_valid: d(&self.fine_valid) }
+    }
+}
+
 /// The encoded scene of a batch: what every ghost stage attends to.
 pub struct Scene {
     pub coarse: Tensor,       // (B, Nc, F)
     pub coarse_xyz: Tensor,   // (B, Nc, 3)
     pub coarse_valid: Tensor, // (B, Nc) bool
-    pub fine: Tensor,         // (B, Nf, F)
-    pub fine_xyz: Tensor,
-    pub fine_valid: Tensor,
+    /// What the fine tokens are computed from (`Fpn::fine_at`): the stride-2 backbone
+    /// features (B, Nf, c2), the FPN's stride-4 level (B, N4, F) and, per fine token, the
+    /// index of its stride-4 parent (Nf,).
+    pub fine_s2: Tensor,
+    pub fine_p4: Tensor,
+    pub fine_parent: Tensor,
+    pub fine_xyz: Tensor,     // (B, Nf, 3)
+    pub fine_valid: Tensor,   // (B, Nf) bool
     pub proprio: Tensor,      // (B, 1, F)
     pub proprio_xyz: Tensor,  // (B, 1, 3)
     pub instruction: Tensor,  // (B, L, F), position = origin
@@ -340,14 +409,13 @@ impl Scene {
     /// backward pass of the heads and of the encoder separately.
     pub fn detached(self) -> (Scene, Vec<(Tensor, Tensor)>) {
         let leaf = |t: &Tensor| t.detach().set_requires_grad(t.requires_grad());
-        let (coarse, fine, proprio, instruction) = (leaf(&self.coarse), leaf(&self.fine), leaf(&self.proprio), leaf(&self.instruction));
-        let pairs = vec![
-            (self.coarse.shallow_clone(), coarse.shallow_clone()),
-            (self.fine.shallow_clone(), fine.shallow_clone()),
-            (self.proprio.shallow_clone(), proprio.shallow_clone()),
-            (self.instruction.shallow_clone(), instruction.shallow_clone()),
-        ];
-        (Scene { coarse, fine, proprio, instruction, ..self }, pairs)
+        let (coarse, fine_s2, fine_p4) = (leaf(&self.coarse), leaf(&self.fine_s2), leaf(&self.fine_p4));
+        let (proprio, instruction) = (leaf(&self.proprio), leaf(&self.instruction));
+        let pairs = [(&self.coarse, &coarse), (&self.fine_s2, &fine_s2), (&self.fine_p4, &fine_p4), (&self.proprio, &proprio), (&self.instruction, &instruction)]
+            .into_iter()
+            .map(|(a, b)| (a.shallow_clone(), b.shallow_clone()))
+            .collect();
+        (Scene { coarse, fine_s2, fine_p4, proprio, instruction, ..self }, pairs)
     }
 
     /// Context tokens [visual, proprio, instruction] with positions and mask.
@@ -363,19 +431,34 @@ impl Scene {
         )
     }
 
-    /// The `count` fine tokens nearest each centre (B, 3), invalid tokens last.
+    /// The indices (B, k) of the `count` fine tokens nearest each centre (B, 3), invalid
+    /// tokens last, with their xyz (B, k, 3) and validity (B, k).
     fn nearest_fine(&self, centre: &Tensor, count: i64) -> (Tensor, Tensor, Tensor) {
-        let n = self.fine.size()[1];
+        let n = self.fine_xyz.size()[1];
         let k = count.min(n);
         let dist = (&self.fine_xyz - centre.unsqueeze(1)).square().sum_dim_intlist(-1, false, Kind::Float);
         let dist = dist.masked_fill(&self.fine_valid.logical_not(), f64::INFINITY);
         let (_, idx) = dist.topk(k, 1, false, true); // (B, k)
-        let f = self.fine.size()[2];
-        let feats = self.fine.gather(1, &idx.unsqueeze(-1).expand([-1, -1, f], false), false);
         let xyz = self.fine_xyz.gather(1, &idx.unsqueeze(-1).expand([-1, -1, 3], false), false);
         let valid = self.fine_valid.gather(1, &idx, false);
-        (feats, xyz, valid)
+        (idx, xyz, valid)
     }
+}
+
+/// Rows `idx` (B, k) of tokens (B, N, F): (B, k, F).
+fn gather_rows(tokens: &Tensor, idx: &Tensor) -> Tensor {
+    let f = tokens.size()[2];
+    tokens.gather(1, &idx.unsqueeze(-1).expand([-1, -1, f], false), false)
+}
+
+/// Per fine token (cam, y, x) at stride 2, the index of its stride-4 parent (cam, y/2, x/2)
+/// in the token order (cam, row, column): nearest-neighbour upsampling by 2.
+fn fine_parents(cameras: i64, fine_h: i64, fine_w: i64, device: Device) -> Tensor {
+    let (h4, w4) = (fine_h / 2, fine_w / 2);
+    let parents: Vec<i64> = (0..cameras)
+        .flat_map(|c| (0..fine_h).flat_map(move |y| (0..fine_w).map(move |x| c * h4 * w4 + (y / 2) * w4 + x / 2)))
+        .collect();
+    Tensor::from_slice(&parents).to_device(device)
 }
 
 // ---------------------------------------------------------------------------------------
@@ -529,58 +612,65 @@ impl Act3d {
     /// Encode a batch once per macro step: visual tokens with their lifted xyz, proprio and
     /// instruction tokens.
     pub fn encode(&self, obs: &ObservationBatch) -> Scene {
-        self.encode_laps(obs, &mut Laps::off())
+        let lifted = LiftedPoints::of(&obs.depth, &obs.intrinsics, &obs.camera_to_world);
+        self.encode_lifted(&obs.images, lifted, &obs.proprio, &obs.instruction, &obs.instruction_mask, &mut Laps::off())
     }
 
-    /// `encode`, its parts timed.
-    pub fn encode_laps(&self, obs: &ObservationBatch, laps: &mut Laps) -> Scene {
-        let s = obs.images.size();
+    /// `encode` with the token positions already lifted (`LiftedPoints`), its parts timed:
+    /// images (B, C, H, W, 3) uint8, proprio (B, 8), instruction (B, L, D) and its mask.
+    pub fn encode_lifted(&self, images: &Tensor, lifted: LiftedPoints, proprio: &Tensor, instruction: &Tensor, instruction_mask: &Tensor, laps: &mut Laps) -> Scene {
+        let s = images.size();
         let (b, c, h, w) = (s[0], s[1], s[2], s[3]);
         assert_eq!(c, self.ncam, "camera count is checked before encoding");
         // Contiguous NCHW: a channels-last input propagates through the convolutions, and
         // libtorch 2.13's oneDNN crashes in the backward pass of a stride-2 1x1 convolution
         // in channels-last (segfault, reproduced in plain PyTorch).
-        let images = obs.images.view([b * c, h, w, 3]).permute([0, 3, 1, 2]).contiguous().to_kind(Kind::Float) / 255.0;
+        let images = images.view([b * c, h, w, 3]).permute([0, 3, 1, 2]).contiguous().to_kind(Kind::Float) / 255.0;
         let images = (images - 0.5) / 0.25;
         laps.lap("image normalisation");
         let features = self.backbone.forward(&images);
         laps.lap("backbone forward");
-        let (coarse, fine) = self.fpn.forward(&features); // (B*C, F, h', w')
-        laps.lap("FPN forward");
-        let (xyz, valid) = unproject(&obs.depth.view([b * c, h, w]), &obs.intrinsics.view([b * c, 3, 3]), &obs.camera_to_world.view([b * c, 4, 4]));
-        let tokens = |feat: Tensor, stride: i64| {
-            let f = feat.size()[1];
-            let (lx, lv) = lift(&xyz, &valid, stride);
-            let n = c * (h / stride) * (w / stride);
-            (feat.permute([0, 2, 3, 1]).reshape([b, n, f]), lx.reshape([b, n, 3]), lv.reshape([b, n]))
+        let (coarse, p4) = self.fpn.forward(&features); // (B*C, F, h/8, w/8), (B*C, F, h/4, w/4)
+        // token-major (B, C * h' * w', channels), tokens in the order (camera, row, column)
+        let tokens = |t: &Tensor| {
+            let s = t.size();
+            t.permute([0, 2, 3, 1]).reshape([b, c * s[2] * s[3], s[1]])
         };
-        let (coarse, coarse_xyz, coarse_valid) = tokens(coarse, COARSE_STRIDE);
-        let (fine, fine_xyz, fine_valid) = tokens(fine, FINE_STRIDE);
-        laps.lap("unprojection + lifting + tokens");
-        let proprio = obs.proprio.to_kind(Kind::Float);
+        let (coarse, fine_s2, fine_p4) = (tokens(&coarse), tokens(&features[0]), tokens(&p4));
+        let fine_parent = fine_parents(c, h / FINE_STRIDE, w / FINE_STRIDE, images.device());
+        laps.lap("FPN forward + tokens");
+        let proprio = proprio.to_kind(Kind::Float);
         let proprio_tok = self.proprio2.forward(&self.proprio1.forward(&proprio).relu()).unsqueeze(1);
         let scene = Scene {
             coarse,
-            coarse_xyz,
-            coarse_valid,
-            fine,
-            fine_xyz,
-            fine_valid,
+            coarse_xyz: lifted.coarse_xyz,
+            coarse_valid: lifted.coarse_valid,
+            fine_s2,
+            fine_p4,
+            fine_parent,
+            fine_xyz: lifted.fine_xyz,
+            fine_valid: lifted.fine_valid,
             proprio: proprio_tok,
             proprio_xyz: proprio.narrow(1, 0, 3).unsqueeze(1),
-            instruction: self.instruction.forward(&obs.instruction.to_kind(Kind::Float)),
-            instruction_mask: obs.instruction_mask.shallow_clone(),
+            instruction: self.instruction.forward(&instruction.to_kind(Kind::Float)),
+            instruction_mask: instruction_mask.shallow_clone(),
         };
         laps.lap("proprio + instruction tokens");
         scene
+    }
+
+    /// The fine tokens `idx` (B, k) of a scene: (B, k, F).
+    fn fine_features(&self, scene: &Scene, idx: &Tensor) -> Tensor {
+        let parent = scene.fine_parent.index_select(0, &idx.flatten(0, -1)).view_as(idx);
+        self.fpn.fine_at(&gather_rows(&scene.fine_s2, idx), &gather_rows(&scene.fine_p4, &parent))
     }
 
     fn stage(&self, i: usize, scene: &Scene, ghosts: &Tensor, centre: Option<&Tensor>) -> (Tensor, Tensor) {
         let ctx = match centre {
             None => scene.context(&scene.coarse, &scene.coarse_xyz, &scene.coarse_valid),
             Some(c) => {
-                let (f, x, v) = scene.nearest_fine(c, self.fine_tokens);
-                scene.context(&f, &x, &v)
+                let (idx, x, v) = scene.nearest_fine(c, self.fine_tokens);
+                scene.context(&self.fine_features(scene, &idx), &x, &v)
             }
         };
         self.stages[i].forward(&self.rotary, ghosts, &scene.proprio_xyz, ctx)
@@ -701,6 +791,55 @@ mod tests {
         };
         let d = l15(&px, &pc) - l15(&(&px + &shift), &(&pc + &shift));
         assert!(max_abs(&d) > 1e-2, "odd head width unexpectedly invariant");
+    }
+
+    #[test]
+    fn fine_tokens_at_their_indices_equal_the_whole_fine_map() {
+        tch::manual_seed(4);
+        let vs = nn::VarStore::new(Device::Cpu);
+        let (channels, f, cams, b) = ([8, 16, 16], 24, 3, 2);
+        let fpn = Fpn::new(vs.root() / "fpn", channels, f);
+        let (h2, w2) = (16, 12); // a fine map of 16 x 12 per camera (images of 32 x 24)
+        let feats = [rand(&[b * cams, 8, h2, w2]), rand(&[b * cams, 16, h2 / 2, w2 / 2]), rand(&[b * cams, 16, h2 / 4, w2 / 4])];
+        let (_, p4) = fpn.forward(&feats);
+        let full = fpn.fine_map(&feats[0], &p4); // (B*C, F, h2, w2)
+        let full_tokens = full.permute([0, 2, 3, 1]).reshape([b, cams * h2 * w2, f]);
+        let tokens = |t: &Tensor| {
+            let s = t.size();
+            t.permute([0, 2, 3, 1]).reshape([b, cams * s[2] * s[3], s[1]])
+        };
+        let parents = fine_parents(cams, h2, w2, Device::Cpu);
+        let n = cams * h2 * w2;
+        let idx = Tensor::randint(n, [b, 40], (Kind::Int64, Device::Cpu));
+        let parent = parents.index_select(0, &idx.flatten(0, -1)).view_as(&idx);
+        let lazy = fpn.fine_at(&gather_rows(&tokens(&feats[0]), &idx), &gather_rows(&tokens(&p4), &parent));
+        let want = gather_rows(&full_tokens, &idx);
+        let err = max_abs(&(&lazy - &want));
+        assert!(err < 1e-5 * max_abs(&want).max(1.0), "fine tokens differ from the whole map by {err}");
+        // every token, not only a sample of them: the parents are the nearest-upsampling ones
+        let all = Tensor::arange(n, (Kind::Int64, Device::Cpu)).unsqueeze(0).repeat([b, 1]);
+        let lazy_all = fpn.fine_at(&tokens(&feats[0]), &gather_rows(&tokens(&p4), &parents.unsqueeze(0).repeat([b, 1])));
+        assert!(max_abs(&(&lazy_all - gather_rows(&full_tokens, &all))) < 1e-5 * max_abs(&full_tokens).max(1.0));
+    }
+
+    #[test]
+    fn lifting_a_batch_equals_lifting_its_samples_one_by_one() {
+        let (b, c, h, w) = (3, 2, 16, 16);
+        let depth = (Tensor::rand([b, c, h, w], (Kind::Float, Device::Cpu)) + 0.5) * Tensor::rand([b, c, h, w], (Kind::Float, Device::Cpu)).gt(0.1);
+        let k = Tensor::from_slice(&[12.0f32, 0.0, 8.0, 0.0, 12.0, 8.0, 0.0, 0.0, 1.0]).view([1, 1, 3, 3]).repeat([b, c, 1, 1]);
+        let pose = crate::geometry::Pose::from_parts("p", [0.1, -0.2, 0.8], [0.9, 0.1, -0.3, 0.2]).unwrap().to_matrix();
+        let m: Vec<f32> = (0..4).flat_map(|r| (0..4).map(move |col| pose[(r, col)] as f32)).collect();
+        let t = Tensor::from_slice(&m).view([1, 1, 4, 4]).repeat([b, c, 1, 1]);
+        let whole = LiftedPoints::of(&depth, &k, &t);
+        let singles: Vec<LiftedPoints> = (0..b).map(|i| LiftedPoints::of(&depth.narrow(0, i, 1), &k.narrow(0, i, 1), &t.narrow(0, i, 1))).collect();
+        let cat = LiftedPoints::cat(&singles);
+        let picked = cat.index_select(&Tensor::from_slice(&[2i64, 0]));
+        for (a, b) in [(&whole.coarse_xyz, &cat.coarse_xyz), (&whole.fine_xyz, &cat.fine_xyz)] {
+            assert!(max_abs(&(a - b)) < 1e-6);
+        }
+        assert!(bool::try_from(whole.fine_valid.eq_tensor(&cat.fine_valid).all()).unwrap());
+        assert!(max_abs(&(picked.fine_xyz.select(0, 0) - whole.fine_xyz.select(0, 2))) < 1e-6);
+        assert_eq!(whole.fine_xyz.size(), vec![b, c * (h / 2) * (w / 2), 3]);
     }
 
     #[test]

@@ -8,9 +8,9 @@ use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
-use tch::{nn, Tensor};
+use tch::{nn, Device, Tensor};
 
-use crate::act3d::Workspace;
+use crate::act3d::{LiftedPoints, Workspace};
 use crate::checkpoint::{self, CheckpointMeta, DataInfo};
 use crate::config::Config;
 use crate::dataset::{self, Sample};
@@ -243,13 +243,43 @@ pub fn batch_indices(seed: u64, step: i64, batch_size: usize, n: usize) -> Vec<u
     out
 }
 
-/// What the steps of one training run read, built once from the demo samples: the
-/// observations, each sample's target keypose (N, 8) and segment (N, S, 8); batches index them.
+/// What the steps of one training run read, built once from the demo samples and stacked
+/// so that a batch is an index_select of its rows (`TrainRows`).
 pub struct TrainSet {
-    observations: Vec<Observation>,
+    rows: TrainRows,
+    len: usize,
+    pub workspace: Workspace,
+}
+
+/// Samples as stacked rows: images (N, C, H, W, 3) uint8, the token positions lifted from
+/// depth (which depend on the sample only, so they are not recomputed per step), proprio
+/// (N, 8), instruction tokens (N, L, D) and mask (N, L), and each sample's target keypose
+/// (N, 8) and segment (N, S, 8). A training batch is the same with N = batch size.
+struct TrainRows {
+    images: Tensor,
+    lifted: LiftedPoints,
+    proprio: Tensor,
+    instruction: Tensor,
+    instruction_mask: Tensor,
     keyposes: Tensor,
     segments: Tensor,
-    pub workspace: Workspace,
+}
+
+impl TrainRows {
+    /// The rows `idx` on `device`.
+    fn select(&self, idx: &[usize], device: Device) -> TrainRows {
+        let idx = Tensor::from_slice(&idx.iter().map(|&i| i as i64).collect::<Vec<_>>());
+        let pick = |t: &Tensor| t.index_select(0, &idx).to_device(device);
+        TrainRows {
+            images: pick(&self.images),
+            lifted: self.lifted.index_select(&idx).to_device(device),
+            proprio: pick(&self.proprio),
+            instruction: pick(&self.instruction),
+            instruction_mask: pick(&self.instruction_mask),
+            keyposes: pick(&self.keyposes),
+            segments: pick(&self.segments),
+        }
+    }
 }
 
 impl TrainSet {
@@ -261,19 +291,44 @@ impl TrainSet {
             o.validate(cfg).map_err(|e| PolicyError::Input(format!("{} (step {}): {e}", s.episode, s.start)))?;
         }
         let workspace = workspace_of(&samples).ok_or_else(|| PolicyError::Input("dataset: no samples".into()))?;
+        let n = samples.len() as i64;
         let keyposes: Vec<f32> = samples.iter().flat_map(|s| s.keypose.map(|v| v as f32)).collect();
-        let keyposes = Tensor::from_slice(&keyposes).view([samples.len() as i64, 8]);
         let segments: Vec<f32> = samples.iter().flat_map(|s| s.segment.iter().flat_map(|p| p.map(|v| v as f32))).collect();
-        let segments = Tensor::from_slice(&segments).view([samples.len() as i64, segment_length as i64, 8]);
-        Ok((TrainSet { observations, keyposes, segments, workspace }, info))
+        // stacked in chunks: lifting holds every pixel's xyz of a chunk at once
+        let (mut images, mut lifted, mut proprio, mut instruction, mut mask) = (Vec::new(), Vec::new(), Vec::new(), Vec::new(), Vec::new());
+        for chunk in observations.chunks(16) {
+            let refs: Vec<&Observation> = chunk.iter().collect();
+            let b = batch(&refs, Device::Cpu);
+            lifted.push(LiftedPoints::of(&b.depth, &b.intrinsics, &b.camera_to_world));
+            images.push(b.images);
+            proprio.push(b.proprio);
+            instruction.push(b.instruction);
+            mask.push(b.instruction_mask);
+        }
+        let rows = TrainRows {
+            images: Tensor::cat(&images, 0),
+            lifted: LiftedPoints::cat(&lifted),
+            proprio: Tensor::cat(&proprio, 0),
+            instruction: Tensor::cat(&instruction, 0),
+            instruction_mask: Tensor::cat(&mask, 0),
+            keyposes: Tensor::from_slice(&keyposes).view([n, 8]),
+            segments: Tensor::from_slice(&segments).view([n, segment_length as i64, 8]),
+        };
+        let set = TrainSet { rows, len: samples.len(), workspace };
+        Ok((set, info))
     }
 
     pub fn len(&self) -> usize {
-        self.observations.len()
+        self.len
     }
 
     pub fn is_empty(&self) -> bool {
-        self.observations.is_empty()
+        self.len == 0
+    }
+
+    /// The samples `idx` as one batch on `device`.
+    fn batch(&self, idx: &[usize], device: Device) -> TrainRows {
+        self.rows.select(idx, device)
     }
 }
 
@@ -323,21 +378,18 @@ impl Trainer<'_> {
         let workspace = set.workspace;
         let device = policy.vs.device();
         let idx = batch_indices(cfg.training.seed, step, cfg.training.batch_size as usize, set.len());
-        let refs: Vec<&Observation> = idx.iter().map(|&i| &set.observations[i]).collect();
-        let obs = batch(&refs, device);
-        let idx_t = Tensor::from_slice(&idx.iter().map(|&i| i as i64).collect::<Vec<_>>());
-        let target = set.keyposes.index_select(0, &idx_t).to_device(device);
-        let seg = set.segments.index_select(0, &idx_t).to_device(device);
+        let b = set.batch(&idx, device);
+        let (target, seg) = (&b.keyposes, &b.segments);
         laps.lap("data assembly");
         let mut rng = Rng::new(cfg.training.seed, step as u64);
-        let encoded = policy.model.encode_laps(&obs, laps);
+        let encoded = policy.model.encode_lifted(&b.images, b.lifted, &b.proprio, &b.instruction, &b.instruction_mask, laps);
         let (scene, leaves) = if split_backward { encoded.detached() } else { (encoded, Vec::new()) };
         let mut parts: Vec<(&'static str, Tensor)> = Vec::new();
         let mut loss = Tensor::zeros([], (tch::Kind::Float, device));
         let mut backward_parts: Vec<(&'static str, Tensor)> = Vec::new();
         let mut predicted_keypose = None;
         if cfg.has_keypose_head() {
-            let l = policy.model.losses(&mut rng, &scene, &target, &workspace, cfg.ghost.train_points, cfg.training.rotation_weight, cfg.training.gripper_weight, laps);
+            let l = policy.model.losses(&mut rng, &scene, target, &workspace, cfg.ghost.train_points, cfg.training.rotation_weight, cfg.training.gripper_weight, laps);
             loss = loss + &l.total;
             backward_parts.push(("keypose head backward", l.total.shallow_clone()));
             let [g1, g2, g3] = l.ghost;
@@ -357,7 +409,7 @@ impl Trainer<'_> {
                     laps.lap("keypose prediction for the denoiser (no grad)");
                 }
                 let ctx = d.context(&scene, predicted_keypose.as_ref(), &workspace);
-                let (mse, grip) = d.loss(&mut rng, &ctx, &seg, &workspace, cfg.method == "act3d_regression");
+                let (mse, grip) = d.loss(&mut rng, &ctx, seg, &workspace, cfg.method == "act3d_regression");
                 let term = &mse * dcfg.diffusion_weight + &grip * dcfg.gripper_weight;
                 loss = loss + &term;
                 backward_parts.push(("denoiser backward", term));
