@@ -136,6 +136,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--tasks", nargs="+", default=None, help="default: every built task")
     p.add_argument("--steps", type=int, default=200)
     p.add_argument("--seed", type=int, default=1000000)
+    p.add_argument("--controllers", nargs="+", default=None, help="default: every controller harness.control drives, side by side")
+    _add_json(p)
+    p = b.add_parser("tracking", help="the expert's commanded poses replayed under another controller: TCP distance per step")
+    p.add_argument("--tasks", nargs="+", default=None, help="default: every built task")
+    p.add_argument("--controller", default="pd_joint_pos")
+    p.add_argument("--seed", type=int, default=1000000)
     _add_json(p)
     return parser
 
@@ -174,6 +180,10 @@ def main(argv: list[str] | None = None) -> int:
         from harness import task_cli
 
         return task_cli.bench_control_main(args)
+    if args.command == "bench" and args.bench_command == "tracking":
+        from harness import task_cli
+
+        return task_cli.bench_tracking_main(args)
     if args.command in ("train", "eval-keyposes", "bench", "plot-training"):
         from harness import policy_cli
 

@@ -1,18 +1,32 @@
 """The action space every policy and the scripted experts share: an absolute end-effector
 pose target (world frame, xyz + quaternion wxyz, of the Panda's `panda_hand_tcp`) plus a
-gripper openness in [0, 1], turned into ManiSkill `pd_ee_pose` actions.
+gripper openness in [0, 1], turned into the action of the env's ManiSkill controller.
 
-ManiSkill's absolute `pd_ee_pose` controller takes [xyz in the robot root frame,
-intrinsic XYZ Euler angles of the target orientation in that frame, gripper in [-1, 1]].
+Two controllers, one interface (`ee_action`); the env is built with `CONTROL_MODE`
+(tasks/base.py), set by `HARNESS_CONTROLLER` in the environment:
+- `pd_ee_pose` (default): ManiSkill's absolute end-effector pose controller. Its action is
+  [xyz in the robot root frame, intrinsic XYZ Euler angles of the target orientation in
+  that frame, gripper in [-1, 1]]; it solves the inverse kinematics inside env.step, in
+  small torch ops.
+- `pd_joint_pos`: the same inverse kinematics solved here (`PoseIK`: the pinocchio model
+  and the call pd_ee_pose makes on the CPU, from the current joint positions, 100
+  iterations, the arm joints active; a failed solve holds the current joints, as there),
+  then ManiSkill's joint position controller with the Panda's same PD gains.
 """
 
 from __future__ import annotations
 
+import os
+
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-CONTROL_MODE = "pd_ee_pose"
+CONTROLLERS = ("pd_ee_pose", "pd_joint_pos")
+CONTROL_MODE = os.environ.get("HARNESS_CONTROLLER", "pd_ee_pose")
+if CONTROL_MODE not in CONTROLLERS:
+    raise ValueError(f"HARNESS_CONTROLLER={CONTROL_MODE!r}: expected one of {', '.join(CONTROLLERS)}")
 FINGER_OPEN = 0.04  # m per finger at full opening
+IK_ITERATIONS = 100  # as ManiSkill's pd_ee_pose on the CPU
 
 
 def _np(x):
@@ -52,15 +66,81 @@ def gripper_openness(env) -> float:
     return float(np.clip((q[-1] + q[-2]) / (2 * FINGER_OPEN), 0.0, 1.0))
 
 
+def _q_conj(q: np.ndarray) -> np.ndarray:
+    return np.array([q[0], -q[1], -q[2], -q[3]])
+
+
+def _q_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Hamilton product of wxyz quaternions."""
+    w1, x1, y1, z1 = a
+    w2, x2, y2, z2 = b
+    return np.array([w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2, w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
+                     w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2, w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2])
+
+
+def _q_rotate(q: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """v rotated by the unit quaternion q (wxyz)."""
+    u = q[1:]
+    t = 2.0 * np.cross(u, v)
+    return v + q[0] * t + np.cross(u, t)
+
+
+class PoseIK:
+    """TCP pose in the robot root frame -> arm joint targets, by the inverse kinematics
+    ManiSkill's pd_ee_pose runs on the CPU (its Kinematics object: the same pinocchio model,
+    link, active-joint mask and initial joint positions), without its torch glue."""
+
+    def __init__(self, env):
+        from mani_skill.agents.controllers.utils.kinematics import Kinematics
+
+        agent = env.unwrapped.agent
+        arm = agent.controller.controllers["arm"]
+        self.kinematics = Kinematics(agent.urdf_path, agent.ee_link_name, agent.robot, arm.active_joint_indices)
+        self.robot = agent.robot
+        self.active = np.asarray(self.kinematics.pmodel_active_joint_indices.cpu())
+        self.controlled = np.asarray(self.kinematics.pmodel_controlled_joint_indices.cpu())
+
+    @staticmethod
+    def of(env) -> "PoseIK":
+        u = env.unwrapped
+        ik = getattr(u, "_harness_pose_ik", None)
+        if ik is None:
+            ik = u._harness_pose_ik = PoseIK(env)
+        return ik
+
+    def joint_targets(self, p_local: np.ndarray, q_local_wxyz: np.ndarray) -> np.ndarray:
+        import sapien
+
+        q0 = _np(self.robot.get_qpos())[0]
+        k = self.kinematics
+        result, success, _ = k.pmodel.compute_inverse_kinematics(
+            k.end_link_idx, sapien.Pose(p_local, q_local_wxyz), initial_qpos=q0[self.active],
+            active_qmask=k.qmask, max_iterations=IK_ITERATIONS)
+        # pd_ee_pose holds the current joints when the solve fails
+        return (result if success else q0[self.active])[self.controlled]
+
+
 def ee_action(env, pose_world, gripper: float) -> np.ndarray:
-    """The pd_ee_pose action that targets `pose_world` with the given gripper openness."""
+    """The action of the env's controller that targets `pose_world` with the given
+    gripper openness."""
     pose_world = np.asarray(pose_world, dtype=np.float64)
     if pose_world.shape != (7,) or not np.all(np.isfinite(pose_world)):
         raise ValueError(f"pose target: expected 7 finite values (xyz + wxyz), got {pose_world}")
+    if np.linalg.norm(pose_world[3:]) < 1e-9:
+        raise ValueError(f"pose target: the quaternion (wxyz) has zero norm: {pose_world}")
     root = root_pose(env)
-    r_root = quat_wxyz_to_rotation(root[3:])
-    p_local = r_root.inv().apply(pose_world[:3] - root[:3])
-    r_local = r_root.inv() * quat_wxyz_to_rotation(pose_world[3:])
-    euler = r_local.as_euler("XYZ")
     g = float(np.clip(gripper, 0.0, 1.0)) * 2.0 - 1.0
-    return np.concatenate([p_local, euler, [g]]).astype(np.float32)
+    mode = env.unwrapped.control_mode
+    if mode == "pd_ee_pose":
+        r_root = quat_wxyz_to_rotation(root[3:])
+        p_local = r_root.inv().apply(pose_world[:3] - root[:3])
+        r_local = r_root.inv() * quat_wxyz_to_rotation(pose_world[3:])
+        return np.concatenate([p_local, r_local.as_euler("XYZ"), [g]]).astype(np.float32)
+    if mode == "pd_joint_pos":
+        # the target in the root frame by plain quaternion algebra (scipy's Rotation objects
+        # cost more than the inverse kinematics)
+        inv_root = _q_conj(root[3:])
+        p_local = _q_rotate(inv_root, pose_world[:3] - root[:3])
+        q_local = _q_mul(inv_root, pose_world[3:] / np.linalg.norm(pose_world[3:]))
+        return np.append(PoseIK.of(env).joint_targets(p_local, q_local), g).astype(np.float32)
+    raise ValueError(f"control mode {mode!r}: harness.control drives {', '.join(CONTROLLERS)}")

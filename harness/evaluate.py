@@ -208,9 +208,14 @@ class Executor:
         from harness.observation import rig_observation
 
         t = time.perf_counter()
-        self.task.skip_observation = False
-        obs = rig_observation(self.task.get_obs(), self.task.camera_names)
-        self.task.skip_observation = True
+        # render only the cameras the policy reads; the expert and recorded rollouts get all
+        cameras = getattr(self.policy, "cameras", None)
+        cameras = tuple(cameras) if cameras and not self.record_every else tuple(self.task.camera_names)
+        self.task.skip_observation, self.task.render_cameras = False, cameras
+        try:
+            obs = rig_observation(self.task.get_obs(), cameras)
+        finally:
+            self.task.skip_observation, self.task.render_cameras = True, None
         res.render_s += time.perf_counter() - t
         obs["proprio"] = np.concatenate([control.tcp_pose(self.env), [self.gripper]])
         obs["macro_step"] = macro_step

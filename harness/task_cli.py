@@ -137,19 +137,20 @@ def table(tasks: list[str], episodes: int, seed_start: int | None, out: Path, ti
     return {"tasks": summaries, "wall_seconds": wall, "out": str(out)}
 
 
-def bench_control(tasks: list[str], steps: int, seed: int) -> list[dict]:
+def bench_control(tasks: list[str], steps: int, seed: int, controller: str = "pd_ee_pose") -> list[dict]:
     """Milliseconds per control step of each task's env as the executor drives it (absolute
     pose targets wobbling around the start pose, observations skipped), split into the
-    physics substeps and the task's success test (both timed inside env.step), ManiSkill's
-    pd_ee_pose controller with the rest of env.step, and our pose-to-action conversion.
-    A failing learned policy's evaluation costs its control budget times this."""
+    physics substeps and the task's success test (both timed inside env.step), the
+    controller with the rest of env.step, and our pose-to-action conversion (for
+    pd_joint_pos it holds the inverse kinematics). A failing learned policy's evaluation
+    costs its control budget times the sum of env.step and the conversion."""
     import time
 
     from harness import control
 
     rows = []
     for task in tasks:
-        env, _ = registry.make_env(task, obs_mode="rgb+depth+segmentation")
+        env, _ = registry.make_env(task, obs_mode="rgb+depth+segmentation", control_mode=controller)
         try:
             env.reset(seed=seed, options={"variation": 0})
             u = env.unwrapped
@@ -188,10 +189,79 @@ def bench_control(tasks: list[str], steps: int, seed: int) -> list[dict]:
         finally:
             env.close()
         ms = lambda x: round(x / steps * 1e3, 3)  # noqa: E731
-        rows.append({"task": task, "steps": steps, "substeps": u.sim_freq // u.control_freq, "env_step_ms": ms(step_s),
+        rows.append({"task": task, "controller": controller, "steps": steps, "substeps": u.sim_freq // u.control_freq, "env_step_ms": ms(step_s),
                      "physics_ms": ms(spent["physics"]), "success_test_ms": ms(spent["success"]), "action_ms": ms(action_s),
-                     "controller_and_rest_ms": ms(step_s - spent["physics"] - spent["success"])})
+                     "controller_and_rest_ms": ms(step_s - spent["physics"] - spent["success"]),
+                     "control_step_ms": ms(step_s + action_s)})
     return rows
+
+def controller_tracking(task: str, seed: int, controller: str, reference: str = "pd_ee_pose") -> dict:
+    """The expert's episode under the `reference` controller, and the same commanded
+    poses and grippers replayed step by step under `controller` from the same initial
+    state: how far the TCP of the replay is from the reference's at each control step, and
+    whether the replay still solves the task."""
+    from harness import control
+    from tasks.base import success_of
+    from tasks.expert import ExpertRunner
+
+    env, _ = registry.make_env(task, control_mode=reference)
+    try:
+        env.reset(seed=seed, options={"variation": 0})
+        env.unwrapped.skip_observation = True
+        result = ExpertRunner(env).run()
+    finally:
+        env.close()
+    tr = result.trajectory
+    commands, reference_tcp = np.asarray(tr["action"])[1:], np.asarray(tr["tcp_pose"])[1:]
+    env, _ = registry.make_env(task, control_mode=controller)
+    replay_tcp, solved = [], False
+    try:
+        env.reset(seed=seed, options={"variation": 0})
+        env.unwrapped.skip_observation = True
+        for c in commands:
+            info = env.step(control.ee_action(env, c[:7], c[7]))[4]
+            solved = solved or success_of(info)
+            replay_tcp.append(control.tcp_pose(env))
+    finally:
+        env.close()
+    replay_tcp = np.asarray(replay_tcp)
+    mm = np.linalg.norm(replay_tcp[:, :3] - reference_tcp[:, :3], axis=1) * 1e3
+    dot = np.clip(np.abs(np.sum(replay_tcp[:, 3:] * reference_tcp[:, 3:], axis=1)), 0.0, 1.0)
+    deg = np.degrees(2.0 * np.arccos(dot))
+    return {"task": task, "seed": seed, "controller": controller, "reference": reference, "steps": len(commands),
+            "reference_solved": bool(result.success_once), "replay_solved": bool(solved),
+            "position_mm_median": round(float(np.median(mm)), 3), "position_mm_p95": round(float(np.percentile(mm, 95)), 3),
+            "position_mm_max": round(float(mm.max()), 3), "rotation_deg_median": round(float(np.median(deg)), 3),
+            "rotation_deg_p95": round(float(np.percentile(deg, 95)), 3), "rotation_deg_max": round(float(deg.max()), 3)}
+
+
+def bench_tracking_main(args) -> int:
+    from harness.control import CONTROLLERS
+    from harness.provenance import machine
+
+    tasks = args.tasks or registry.built_tasks()
+    try:
+        for t in tasks:
+            registry.task_class(t)
+    except (KeyError, ValueError) as e:
+        print(f"error: {e.args[0] if e.args else e}", file=sys.stderr)
+        return 2
+    if args.controller not in CONTROLLERS:
+        print(f"error: unknown controller {args.controller!r}; controllers: {', '.join(CONTROLLERS)}", file=sys.stderr)
+        return 2
+    rows = [controller_tracking(t, args.seed, args.controller) for t in tasks]
+    if args.json:
+        print(json.dumps({"machine": machine(), "rows": rows}))
+        return 0
+    print(f"the expert's commanded poses under pd_ee_pose, replayed under {args.controller} (seed {args.seed}): "
+          f"TCP distance per control step")
+    print(f"{'task':<30} {'steps':>6} {'mm median':>10} {'p95':>7} {'max':>7} {'deg median':>11} {'p95':>6} {'max':>6}  solved (ref / replay)")
+    for r in rows:
+        print(f"{r['task']:<30} {r['steps']:>6} {r['position_mm_median']:>10.3f} {r['position_mm_p95']:>7.2f} {r['position_mm_max']:>7.2f} "
+              f"{r['rotation_deg_median']:>11.3f} {r['rotation_deg_p95']:>6.2f} {r['rotation_deg_max']:>6.2f}  "
+              f"{r['reference_solved']} / {r['replay_solved']}")
+    return 0
+
 
 def bench_control_main(args) -> int:
     tasks = args.tasks or registry.built_tasks()
@@ -206,15 +276,30 @@ def bench_control_main(args) -> int:
         return 2
     from harness.provenance import machine
 
-    rows = bench_control(tasks, args.steps, args.seed)
+    from harness.control import CONTROLLERS
+
+    controllers = args.controllers or list(CONTROLLERS)
+    for c in controllers:
+        if c not in CONTROLLERS:
+            print(f"error: unknown controller {c!r}; controllers: {', '.join(CONTROLLERS)}", file=sys.stderr)
+            return 2
+    rows = [r for t in tasks for c in controllers for r in bench_control([t], args.steps, args.seed, c)]  # side by side, task by task
     if args.json:
         print(json.dumps({"machine": machine(), "rows": rows}))
         return 0
-    print(f"ms per control step ({args.steps} steps per task; {machine()})")
-    print(f"{'task':<38} {'env.step':>9} {'controller+':>12} {'physics':>9} {'success':>8} {'action':>8}")
+    print(f"ms per control step ({args.steps} steps per task; {machine()}); control step = env.step + action")
+    print(f"{'task':<30} {'controller':<13} {'step':>7} {'env.step':>9} {'controller+':>12} {'physics':>8} {'success':>8} {'action':>7}")
     for r in rows:
-        print(f"{r['task']:<38} {r['env_step_ms']:>9.2f} {r['controller_and_rest_ms']:>12.2f} {r['physics_ms']:>9.2f}"
-              f" {r['success_test_ms']:>8.2f} {r['action_ms']:>8.2f}")
+        print(f"{r['task']:<30} {r['controller']:<13} {r['control_step_ms']:>7.2f} {r['env_step_ms']:>9.2f} "
+              f"{r['controller_and_rest_ms']:>12.2f} {r['physics_ms']:>8.2f} {r['success_test_ms']:>8.2f} {r['action_ms']:>7.2f}")
+    if len(controllers) > 1:
+        import statistics
+
+        by = {c: {r["task"]: r["control_step_ms"] for r in rows if r["controller"] == c} for c in controllers}
+        base = controllers[0]
+        for c in controllers[1:]:
+            ratios = [by[base][t] / by[c][t] for t in tasks]
+            print(f"{base} / {c}, control step, median over {len(tasks)} tasks: {statistics.median(ratios):.2f}x")
     return 0
 
 

@@ -17,6 +17,7 @@ from mani_skill.sensors.camera import CameraConfig
 from mani_skill.utils import sapien_utils
 from mani_skill.utils.building.ground import build_ground
 
+from harness import control
 from tasks import rig
 
 TABLE_SIZE = (1.6, 1.4, 0.05)  # m (x, y, thickness); its top is z = 0
@@ -75,7 +76,7 @@ class RigTask(BaseEnv):
         self.camera_perturb_seed = camera_perturb_seed
         self.camera_names = tuple(cameras)
         kwargs.setdefault("reward_mode", "none")
-        kwargs.setdefault("control_mode", "pd_ee_pose")  # harness.control.CONTROL_MODE
+        kwargs.setdefault("control_mode", control.CONTROL_MODE)
         super().__init__(*args, robot_uids=robot_uids, **kwargs)
 
     # -- episodes --------------------------------------------------------------------
@@ -96,12 +97,34 @@ class RigTask(BaseEnv):
         self.instruction = self.VARIATIONS[variation][int(self.rng.integers(len(self.VARIATIONS[variation])))]
         return super().reset(seed=int(seed), options=options)
 
+    #: The cameras get_obs renders, by name; None: every rig camera. The executor sets the
+    #: policy's cameras, so a macro step renders only what the policy reads.
+    render_cameras: tuple[str, ...] | None = None
+
     def get_obs(self, info=None, unflattened: bool = False):
         # Between macro steps the harness steps physics without rendering (EVALUATION.md):
         # it sets skip_observation and calls get_obs() itself when the policy needs a view.
         if getattr(self, "skip_observation", False):
             return {}
         return super().get_obs(info, unflattened)
+
+    def capture_sensor_data(self):
+        for name, sensor in self._sensors.items():
+            if self.render_cameras is None or name in self.render_cameras:
+                sensor.capture()
+
+    def _get_obs_sensor_data(self, apply_texture_transforms: bool = True) -> dict:
+        if self.render_cameras is None:
+            return super()._get_obs_sensor_data(apply_texture_transforms)
+        unknown = [c for c in self.render_cameras if c not in self.scene.sensors]
+        if unknown:
+            raise KeyError(f"render_cameras {unknown}: the rig has {sorted(self.scene.sensors)}")
+        every = self.scene.sensors
+        self.scene.sensors = {n: s for n, s in every.items() if n in self.render_cameras}
+        try:  # ManiSkill reads the texture of every sensor in scene.sensors
+            return super()._get_obs_sensor_data(apply_texture_transforms)
+        finally:
+            self.scene.sensors = every
 
     def tcp_pose(self) -> np.ndarray:
         """The end-effector (TCP) pose in the world, [x, y, z, qw, qx, qy, qz]."""

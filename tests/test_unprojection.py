@@ -59,3 +59,31 @@ def test_table_pixels_lie_on_the_table_plane(probe_observation):
         z = points[table][:, 2]
         assert table.sum() > 500
         assert np.percentile(np.abs(z), 99) < 1.5e-3, f"{name}: table z 99th pct {np.percentile(np.abs(z), 99) * 1e3:.2f} mm"
+
+
+def test_a_subset_of_cameras_renders_only_those_and_the_same_pixels(probe_observation):
+    """The executor renders only the policy's cameras (RigTask.render_cameras)."""
+    import gymnasium as gym
+    import numpy as np
+    import pytest
+
+    import tasks.probe  # noqa: F401
+    from harness.observation import rig_observation
+
+    env = gym.make("ProbeBox-v0", obs_mode="rgb+depth+segmentation", resolution=128)
+    env.reset(seed=0)
+    u = env.unwrapped
+    u.render_cameras = ("wrist", "left_shoulder")
+    obs = u.get_obs()
+    assert sorted(obs["sensor_data"]) == ["left_shoulder", "wrist"]
+    sub = rig_observation(obs, u.render_cameras)
+    for i, name in enumerate(u.render_cameras):
+        j = probe_observation["cameras"].index(name)
+        assert np.array_equal(sub["images"][i], probe_observation["images"][j]), name
+        assert np.allclose(sub["depth"][i], probe_observation["depth"][j]), name
+    u.render_cameras = ("no_such_camera",)
+    with pytest.raises(KeyError, match="no_such_camera"):
+        u.get_obs()
+    u.render_cameras = None
+    assert len(u.get_obs()["sensor_data"]) == len(probe_observation["cameras"])
+    env.close()
