@@ -56,6 +56,8 @@ def main() -> int:
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override for this checkout's run only")
     p.add_argument("--runs", default="runs/bench/curves")
     p.add_argument("--out", default="results/bench/train_loss_curves.png")
+    p.add_argument("--label", default=None, help="the other build's name in the plot (default: --against)")
+    p.add_argument("--plot-only", action="store_true", help="plot the runs already in --runs, train nothing")
     a = p.parse_args()
     overrides = {k: json.loads(v) if v[:1] in "0123456789-[{tf\"" else v for k, v in (s.split("=", 1) for s in a.set)}
     runs = {"this checkout": (None, overrides), "against": (a.against, {})}
@@ -68,9 +70,14 @@ def main() -> int:
         if module:
             env["PYTHONPATH"] = str(Path(module).resolve()) + os.pathsep + env.get("PYTHONPATH", "")
         out.parent.mkdir(parents=True, exist_ok=True)
+        if a.plot_only:
+            procs[label] = (out, None)
+            continue
         procs[label] = (out, subprocess.Popen([sys.executable, "-c", RUN, json.dumps(args)], env=env, cwd="/",
                                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True))
     for label, (out, proc) in procs.items():
+        if proc is None:
+            continue
         stdout, stderr = proc.communicate()
         if proc.returncode != 0:
             print(f"error: the {label} run failed:\n{stderr[-3000:]}", file=sys.stderr)
@@ -97,7 +104,7 @@ def main() -> int:
     ax.set_ylabel("loss")
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7, ncol=2)
-    ax.set_title(f"{a.method} ({a.preset}), same demos and seed: this checkout (solid) vs {a.against} (dashed)", fontsize=9)
+    ax.set_title(f"{a.method} ({a.preset}), same demos and seed: this checkout (solid) vs {a.label or a.against} (dashed)", fontsize=9)
     Path(a.out).parent.mkdir(parents=True, exist_ok=True)
     fig.tight_layout()
     fig.savefig(a.out, dpi=110)
