@@ -235,19 +235,34 @@ def controller_tracking(task: str, seed: int, controller: str, reference: str = 
             "rotation_deg_p95": round(float(np.percentile(deg, 95)), 3), "rotation_deg_max": round(float(deg.max()), 3)}
 
 
-def bench_tracking_main(args) -> int:
-    from harness.control import CONTROLLERS
-    from harness.provenance import machine
-
-    tasks = args.tasks or registry.built_tasks()
+def _bench_tasks(names: list[str] | None) -> list[str] | None:
+    """The tasks a bench command runs (default: every built task), or None after saying
+    which name is unknown."""
+    tasks = names or registry.built_tasks()
     try:
         for t in tasks:
             registry.task_class(t)
     except (KeyError, ValueError) as e:
         print(f"error: {e.args[0] if e.args else e}", file=sys.stderr)
-        return 2
-    if args.controller not in CONTROLLERS:
-        print(f"error: unknown controller {args.controller!r}; controllers: {', '.join(CONTROLLERS)}", file=sys.stderr)
+        return None
+    return tasks
+
+
+def _known_controllers(names: list[str]) -> bool:
+    from harness.control import CONTROLLERS
+
+    for c in names:
+        if c not in CONTROLLERS:
+            print(f"error: unknown controller {c!r}; controllers: {', '.join(CONTROLLERS)}", file=sys.stderr)
+            return False
+    return True
+
+
+def bench_tracking_main(args) -> int:
+    from harness.provenance import machine
+
+    tasks = _bench_tasks(args.tasks)
+    if tasks is None or not _known_controllers([args.controller]):
         return 2
     rows = [controller_tracking(t, args.seed, args.controller) for t in tasks]
     if args.json:
@@ -264,12 +279,8 @@ def bench_tracking_main(args) -> int:
 
 
 def bench_control_main(args) -> int:
-    tasks = args.tasks or registry.built_tasks()
-    try:
-        for t in tasks:
-            registry.task_class(t)
-    except (KeyError, ValueError) as e:
-        print(f"error: {e.args[0] if e.args else e}", file=sys.stderr)
+    tasks = _bench_tasks(args.tasks)
+    if tasks is None:
         return 2
     if args.steps < 1:
         print("--steps must be at least 1", file=sys.stderr)
@@ -279,10 +290,8 @@ def bench_control_main(args) -> int:
     from harness.control import CONTROLLERS
 
     controllers = args.controllers or list(CONTROLLERS)
-    for c in controllers:
-        if c not in CONTROLLERS:
-            print(f"error: unknown controller {c!r}; controllers: {', '.join(CONTROLLERS)}", file=sys.stderr)
-            return 2
+    if not _known_controllers(controllers):
+        return 2
     rows = [r for t in tasks for c in controllers for r in bench_control([t], args.steps, args.seed, c)]  # side by side, task by task
     if args.json:
         print(json.dumps({"machine": machine(), "rows": rows}))

@@ -60,10 +60,27 @@ def test_bench_control_splits_a_control_step_into_its_parts():
     assert out.returncode == 0, out.stderr[-2000:]
     result = json.loads(out.stdout)
     assert "cores" in result["machine"]
-    assert [r["task"] for r in result["rows"]] == ["reach_target", "put_cup_in_cabinet"]
+    # both controllers, side by side, task by task
+    assert [(r["task"], r["controller"]) for r in result["rows"]] == [
+        ("reach_target", "pd_ee_pose"), ("reach_target", "pd_joint_pos"),
+        ("put_cup_in_cabinet", "pd_ee_pose"), ("put_cup_in_cabinet", "pd_joint_pos")]
     for r in result["rows"]:
         assert r["steps"] == 5 and r["substeps"] == 5
         assert 0 < r["physics_ms"] and 0 < r["success_test_ms"] and 0 < r["action_ms"]
         assert r["env_step_ms"] >= r["controller_and_rest_ms"] > 0
+        assert r["control_step_ms"] >= r["env_step_ms"]
     bad = run("bench", "control", "--tasks", "nope")
     assert bad.returncode == 2 and "unknown task 'nope'" in bad.stderr
+    bad = run("bench", "control", "--tasks", "reach_target", "--controllers", "pd_magic")
+    assert bad.returncode == 2 and "unknown controller 'pd_magic'" in bad.stderr
+
+
+def test_bench_tracking_replays_the_experts_commands_under_the_joint_controller():
+    out = run("bench", "tracking", "--tasks", "reach_target", "--json")
+    assert out.returncode == 0, out.stderr[-2000:]
+    (r,) = json.loads(out.stdout)["rows"]
+    assert r["task"] == "reach_target" and r["controller"] == "pd_joint_pos" and r["steps"] > 10
+    assert r["reference_solved"] and r["replay_solved"]
+    assert r["position_mm_median"] < 3.0 and r["rotation_deg_median"] < 1.0
+    bad = run("bench", "tracking", "--tasks", "reach_target", "--controller", "pd_magic")
+    assert bad.returncode == 2 and "unknown controller" in bad.stderr
