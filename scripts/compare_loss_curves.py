@@ -59,7 +59,9 @@ def main() -> int:
     p.add_argument("--label", default=None, help="the other build's name in the plot (default: --against)")
     p.add_argument("--plot-only", action="store_true", help="plot the runs already in --runs, train nothing")
     a = p.parse_args()
-    overrides = {k: json.loads(v) if v[:1] in "0123456789-[{tf\"" else v for k, v in (s.split("=", 1) for s in a.set)}
+    from harness.train_bench import parse_overrides
+
+    overrides = parse_overrides(a.set)  # KEY=VALUE, the value as JSON else a string, as harness bench train
     runs = {"this checkout": (None, overrides), "against": (a.against, {})}
     procs = {}
     for label, (module, over) in runs.items():
