@@ -4,14 +4,18 @@ gripper openness in [0, 1], turned into the action of the env's ManiSkill contro
 
 Two controllers, one interface (`ee_action`); the env is built with `CONTROL_MODE`
 (tasks/base.py), set by `HARNESS_CONTROLLER` in the environment:
-- `pd_ee_pose` (default): ManiSkill's absolute end-effector pose controller. Its action is
-  [xyz in the robot root frame, intrinsic XYZ Euler angles of the target orientation in
-  that frame, gripper in [-1, 1]]; it solves the inverse kinematics inside env.step, in
-  small torch ops.
-- `pd_joint_pos`: the same inverse kinematics solved here (`PoseIK`: the pinocchio model
-  and the call pd_ee_pose makes on the CPU, from the current joint positions, 100
+- `pd_joint_pos` (default): the target in the robot root frame by quaternion algebra, the
+  arm's joint targets from the inverse kinematics ManiSkill's pd_ee_pose runs on the CPU
+  (`PoseIK`: its pinocchio model and call, from the current joint positions, 100
   iterations, the arm joints active; a failed solve holds the current joints, as there),
-  then ManiSkill's joint position controller with the Panda's same PD gains.
+  then ManiSkill's joint position controller with the Panda's same PD gains. ~3x cheaper
+  per control step than pd_ee_pose, the same TCP to 0.000 mm median on the experts'
+  commands, experts and executor checked under it (results/bench/control.md,
+  results/expert_check_pd_joint_pos, results/executor_check_pd_joint_pos).
+- `pd_ee_pose`: ManiSkill's absolute end-effector pose controller. Its action is [xyz in
+  the robot root frame, intrinsic XYZ Euler angles of the target orientation in that frame,
+  gripper in [-1, 1]]; it solves the inverse kinematics inside env.step, in small torch ops.
+Robot state is read from the PhysX objects directly on the CPU simulator (`_physx`).
 """
 
 from __future__ import annotations
@@ -22,7 +26,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 CONTROLLERS = ("pd_ee_pose", "pd_joint_pos")
-CONTROL_MODE = os.environ.get("HARNESS_CONTROLLER", "pd_ee_pose")
+CONTROL_MODE = os.environ.get("HARNESS_CONTROLLER", "pd_joint_pos")
 if CONTROL_MODE not in CONTROLLERS:
     raise ValueError(f"HARNESS_CONTROLLER={CONTROL_MODE!r}: expected one of {', '.join(CONTROLLERS)}")
 FINGER_OPEN = 0.04  # m per finger at full opening
@@ -46,15 +50,54 @@ def rotation_to_quat_wxyz(r: Rotation) -> np.ndarray:
     return q if q[0] >= 0 else -q
 
 
+def _physx(entity):
+    """The single PhysX object behind a ManiSkill articulation or link when the scene runs
+    on the CPU (one env), read directly: ManiSkill's batched torch accessors cost ~0.3 ms a
+    pose on this CPU, the PhysX call ~10 us. None on the GPU simulator, whose per-object
+    state is not kept up to date; callers then use the torch accessor."""
+    objs = getattr(entity, "_objs", None)
+    scene = getattr(entity, "scene", None)
+    if objs is None or len(objs) != 1 or scene is None or getattr(scene, "gpu_sim_enabled", True):
+        return None
+    return objs[0]
+
+
+def _pose7(p) -> np.ndarray:
+    return np.concatenate([np.asarray(p.p, dtype=np.float64), np.asarray(p.q, dtype=np.float64)])
+
+
+def qpos(env) -> np.ndarray:
+    """The robot's joint positions (arm joints, then the two fingers), float64."""
+    robot = env.unwrapped.agent.robot
+    a = _physx(robot)
+    return np.asarray(a.get_qpos(), dtype=np.float64) if a is not None else _np(robot.get_qpos())[0]
+
+
+def qvel(env) -> np.ndarray:
+    """The robot's joint velocities, in qpos's order."""
+    robot = env.unwrapped.agent.robot
+    a = _physx(robot)
+    return np.asarray(a.get_qvel(), dtype=np.float64) if a is not None else _np(robot.get_qvel())[0]
+
+
 def root_pose(env) -> np.ndarray:
-    p = env.unwrapped.agent.robot.pose
+    robot = env.unwrapped.agent.robot
+    a = _physx(robot)
+    if a is not None:
+        return _pose7(a.get_root_pose())
+    p = robot.pose
     return np.concatenate([_np(p.p)[0], _np(p.q)[0]])
 
 
 def tcp_pose(env) -> np.ndarray:
     """The current end-effector (TCP) pose in the world, [x, y, z, qw, qx, qy, qz], w >= 0."""
-    p = env.unwrapped.agent.tcp.pose
-    out = np.concatenate([_np(p.p)[0], _np(p.q)[0]])
+    tcp = env.unwrapped.agent.tcp
+    link = _physx(tcp)
+    if link is not None:
+        out = _pose7(link.get_entity_pose())
+    else:
+        p = tcp.pose
+        out = np.concatenate([_np(p.p)[0], _np(p.q)[0]])
     if out[3] < 0:
         out[3:] *= -1
     return out
@@ -62,7 +105,7 @@ def tcp_pose(env) -> np.ndarray:
 
 def gripper_openness(env) -> float:
     """Finger opening in [0, 1] (1 = fully open)."""
-    q = _np(env.unwrapped.agent.robot.get_qpos())[0]
+    q = qpos(env)
     return float(np.clip((q[-1] + q[-2]) / (2 * FINGER_OPEN), 0.0, 1.0))
 
 
@@ -80,9 +123,12 @@ def _q_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 def _q_rotate(q: np.ndarray, v: np.ndarray) -> np.ndarray:
     """v rotated by the unit quaternion q (wxyz)."""
-    u = q[1:]
-    t = 2.0 * np.cross(u, v)
-    return v + q[0] * t + np.cross(u, t)
+    w, x, y, z = (float(c) for c in q)
+    vx, vy, vz = (float(c) for c in v)
+    # t = 2 u x v, then v + w t + u x t (u = the vector part), as scalars: np.cross on
+    # 3-vectors costs more than the rest of the conversion
+    tx, ty, tz = 2.0 * (y * vz - z * vy), 2.0 * (z * vx - x * vz), 2.0 * (x * vy - y * vx)
+    return np.array([vx + w * tx + (y * tz - z * ty), vy + w * ty + (z * tx - x * tz), vz + w * tz + (x * ty - y * tx)])
 
 
 class PoseIK:
@@ -96,7 +142,7 @@ class PoseIK:
         agent = env.unwrapped.agent
         arm = agent.controller.controllers["arm"]
         self.kinematics = Kinematics(agent.urdf_path, agent.ee_link_name, agent.robot, arm.active_joint_indices)
-        self.robot = agent.robot
+        self.env = env
         self.active = np.asarray(self.kinematics.pmodel_active_joint_indices.cpu())
         self.controlled = np.asarray(self.kinematics.pmodel_controlled_joint_indices.cpu())
 
@@ -111,7 +157,7 @@ class PoseIK:
     def joint_targets(self, p_local: np.ndarray, q_local_wxyz: np.ndarray) -> np.ndarray:
         import sapien
 
-        q0 = _np(self.robot.get_qpos())[0]
+        q0 = qpos(self.env)
         k = self.kinematics
         result, success, _ = k.pmodel.compute_inverse_kinematics(
             k.end_link_idx, sapien.Pose(p_local, q_local_wxyz), initial_qpos=q0[self.active],

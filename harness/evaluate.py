@@ -48,6 +48,7 @@ class MacroAction:
     keypose: np.ndarray  # (8,) xyz, quaternion wxyz, gripper
     segment: np.ndarray | None  # (S, 8) or None: reach the keypose with the planner
     policy_s: float = 0.0
+    ghosts: list | None = None  # per ghost stage {"positions": (K, 3), "probabilities": (K,)}, best first
 
 
 class PolicyError(Exception):
@@ -111,6 +112,7 @@ class RustPolicy:
 
         from harness.text import TextEncoder
 
+        self.checkpoint = checkpoint
         self.policy = cp.Policy.load(checkpoint)
         if ghost_points:
             self.policy.ghost_points = list(ghost_points)
@@ -124,6 +126,20 @@ class RustPolicy:
         feats, mask = self.encoder.encode(env.unwrapped.instruction)
         self.instruction = (feats, mask)
 
+    def act_recorded(self, sample: dict) -> np.ndarray:
+        """The keypose predicted from a demo sample's recorded observation (harness.trace),
+        by a second copy of the checkpoint, so the rollout's own sampling is untouched."""
+        import chained_policy as cp
+
+        if getattr(self, "_twin", None) is None:
+            self._twin = cp.Policy.load(self.checkpoint)
+            self._twin.ghost_points = self.policy.ghost_points
+        idx = [sample["cameras"].index(c) for c in self.cameras]
+        obs = {"images": sample["images"][idx], "depth": sample["depth"][idx], "intrinsics": sample["intrinsics"][idx],
+               "camera_to_world": sample["camera_to_world"][idx], "proprio": sample["proprio"],
+               "instruction_tokens": sample["instruction_tokens"], "instruction_mask": sample["instruction_mask"]}
+        return np.asarray(self._twin.act(obs)["keypose"])
+
     def act(self, observation: dict) -> MacroAction:
         idx = [observation["cameras"].index(c) for c in self.cameras]
         obs = {
@@ -136,8 +152,10 @@ class RustPolicy:
             "instruction_mask": self.instruction[1],
         }
         out = self.policy.act(obs)
+        ghosts = [{"positions": np.asarray(g["positions"]).tolist(), "probabilities": np.asarray(g["probabilities"]).tolist()}
+                  for g in out.get("ghosts", [])]
         return MacroAction(keypose=np.asarray(out["keypose"]), segment=None if out["segment"] is None else np.asarray(out["segment"]),
-                           policy_s=out["timings"]["total_s"])
+                           policy_s=out["timings"]["total_s"], ghosts=ghosts or None)
 
 
 # ------------------------------------------------------------------------------------
@@ -158,6 +176,8 @@ class EpisodeResult:
     planner_s: float = 0.0
     wall_s: float = 0.0
     frames: list = dataclasses.field(default_factory=list)  # (control step, rig observation) when recording
+    states: list = dataclasses.field(default_factory=list)  # robot state per control step when recording
+    macro_log: list = dataclasses.field(default_factory=list)  # per macro step when recording: its action and path
 
 
 def check_macro_action(a: MacroAction) -> None:
@@ -230,7 +250,9 @@ class Executor:
         self.gripper = float(target[7])
         info = self.env.step(control.ee_action(self.env, target[:7], self.gripper))[4]
         res.control_steps += 1
-        q = control._np(self.task.agent.robot.get_qpos())
+        if self.record_every:
+            self.log_state(res, target)
+        q = control.qpos(self.env)
         if not np.all(np.isfinite(q)):
             raise EpisodeFailure("sim_unstable", f"non-finite robot state after control step {res.control_steps}")
         if success_of(info):
@@ -238,6 +260,13 @@ class Executor:
         res.physics_s += time.perf_counter() - t
         if self.record_every and res.control_steps % self.record_every == 0:
             self.observe(res, -1)
+
+    def log_state(self, res: EpisodeResult, target: np.ndarray | None) -> None:
+        """The robot state after `res.control_steps` steps (demo schema's RobotState)."""
+        res.states.append({"step": res.control_steps, "tcp_pose": control.tcp_pose(self.env).tolist(),
+                           "gripper": control.gripper_openness(self.env), "gripper_target": self.gripper,
+                           "qpos": control.qpos(self.env).tolist(), "qvel": control.qvel(self.env).tolist(),
+                           "action": (np.zeros(8) if target is None else np.asarray(target, float)).tolist()})
 
     def planned_targets(self, res: EpisodeResult, keypose: np.ndarray) -> list[np.ndarray]:
         """act3d_planner: a collision-aware plan to the keypose (straight line for short
@@ -253,7 +282,7 @@ class Executor:
             else:
                 if self._planner is None:
                     self._planner = panda_planner()
-                qpos = control._np(self.task.agent.robot.get_qpos())[0]
+                qpos = control.qpos(self.env)
                 try:
                     poses = plan_to_pose(self._planner, self.task, qpos, keypose[:7], 1.0 / self.freq)
                 except ExpertFailure:
@@ -277,6 +306,8 @@ class Executor:
             except Exception as e:  # noqa: BLE001 - a policy that cannot start is a policy error
                 raise EpisodeFailure("policy_error", f"reset: {type(e).__name__}: {e}") from e
             self.gripper = control.gripper_openness(self.env)
+            if self.record_every:
+                self.log_state(res, None)
             while res.macro_steps < self.macro_budget and not res.success_once:
                 obs = self.observe(res, res.macro_steps)
                 try:
@@ -293,6 +324,12 @@ class Executor:
                     targets = self.planned_targets(res, np.asarray(action.keypose, dtype=float))
                 else:
                     targets = segment_targets(np.asarray(action.segment, dtype=float), self.freq)
+                if self.record_every:
+                    res.macro_log.append({"macro_step": res.macro_steps - 1, "control_step": res.control_steps,
+                                          "keypose": np.asarray(action.keypose, float).tolist(),
+                                          "segment": None if action.segment is None else np.asarray(action.segment, float).tolist(),
+                                          "path": [np.asarray(t[:3], float).tolist() for t in targets],
+                                          "ghosts": action.ghosts})
                 for target in targets:
                     self.step(res, target)
                     for _ in range(MAX_LAG_HOLD):

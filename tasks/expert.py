@@ -196,11 +196,10 @@ class ExpertRunner:
 
     # -- bookkeeping -------------------------------------------------------------------
     def _log_state(self, action=None):
-        robot = self.task.agent.robot
         self.record["tcp_pose"].append(control.tcp_pose(self.env))
         self.record["gripper"].append(control.gripper_openness(self.env))
-        self.record["qpos"].append(control._np(robot.get_qpos())[0])
-        self.record["qvel"].append(control._np(robot.get_qvel())[0])
+        self.record["qpos"].append(control.qpos(self.env))
+        self.record["qvel"].append(control.qvel(self.env))
         self.record["gripper_target"].append(self.target_gripper)
         self.record["action"].append(np.zeros(8) if action is None else action)
 
@@ -212,7 +211,7 @@ class ExpertRunner:
         action = control.ee_action(self.env, target_pose, self.target_gripper)
         info = self.env.step(action)[4]
         self.steps += 1
-        state = control._np(self.task.agent.robot.get_qpos())
+        state = control.qpos(self.env)
         if not np.all(np.isfinite(state)):
             raise ExpertFailure("sim_unstable", "non-finite robot state")
         if success_of(info):
@@ -237,7 +236,7 @@ class ExpertRunner:
     def planned_poses(self, goal: np.ndarray, ignore=(), speed_scale: float = 1.0) -> list[np.ndarray]:
         from harness.planner import plan_to_pose, plan_via_pose
 
-        qpos = control._np(self.task.agent.robot.get_qpos())[0]
+        qpos = control.qpos(self.env)
         planner = self.planner()
         vel, acc = np.array(planner.joint_vel_limits), np.array(planner.joint_acc_limits)
         planner.joint_vel_limits, planner.joint_acc_limits = vel * speed_scale, acc * speed_scale
