@@ -88,6 +88,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed-start", type=int, default=None, help="first seed (default: the test range)")
     p.add_argument("--results", default="runs/results.sqlite", help="results store (SQLite, one row per episode)")
     p.add_argument("--record", default=None, metavar="DIR", help="write each rollout as MCAP + a GIF of the left shoulder camera")
+    p.add_argument("--trace", default=None, metavar="DIR",
+                   help="write a per-macro-step trace of each episode (predicted keypose, nearest demo keypose, live vs recorded observation) as JSONL")
+    p.add_argument("--trace-demos", nargs="+", default=None, metavar="DEMOS",
+                   help="demo folders the trace compares with (default: demos/TASK when it exists)")
     p.add_argument("--workers", type=int, default=1)
     p.add_argument("--macro-budget", type=int, default=None, help="macro steps per episode (default: the task's budget)")
     _add_json(p)

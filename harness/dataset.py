@@ -31,7 +31,7 @@ def read_episode(path: str | Path) -> dict:
             messages = [(ch.topic, msg.log_time, msg.data) for _, ch, msg in reader.iter_messages(log_time_order=True)]
         except Exception as e:  # noqa: BLE001 - the mcap library raises many kinds
             raise EpisodeError(f"{path}: not a complete MCAP episode file ({type(e).__name__}: {e}); re-record it") from e
-    ep = {"path": str(path), "robot_state": [], "frames": {}}
+    ep = {"path": str(path), "robot_state": [], "frames": {}, "macro_steps": []}
     for topic, log_ns, data in messages:
         try:
             msg = json.loads(data)
@@ -47,6 +47,8 @@ def read_episode(path: str | Path) -> dict:
             ep["robot_state"].append(msg)
         elif topic == S.TOPIC_END:
             ep["end"] = msg
+        elif topic == S.TOPIC_MACRO_STEP:
+            ep["macro_steps"].append(msg)
         elif topic.startswith("/camera/"):
             _, _, cam, kind = topic.split("/")
             ep["frames"].setdefault(log_ns, {}).setdefault(cam, {})[kind] = msg

@@ -10,8 +10,41 @@ from pathlib import Path
 import numpy as np
 
 
+def _project(points, obs: dict, i: int):
+    """World points (N, 3) into camera i's pixels: (uv (N, 2), in front of the camera (N,))."""
+    pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    world_to_cam = np.linalg.inv(obs["camera_to_world"][i])
+    pc = (world_to_cam[:3, :3] @ pts.T + world_to_cam[:3, 3:4]).T
+    uv = (obs["intrinsics"][i] @ pc.T).T
+    return uv[:, :2] / np.maximum(uv[:, 2:3], 1e-6) - 0.5, pc[:, 2] > 0.02
+
+
+def _draw_prediction(img, macro: dict, obs: dict, i: int) -> None:
+    """A rollout's prediction at a macro step: ghost stages' best points (yellow, orange,
+    magenta), the segment (blue), the keypose (green = open, red = closed)."""
+    import cv2
+
+    colours = [(255, 230, 25), (255, 128, 0), (230, 25, 230)]
+    for stage, ghosts in enumerate(macro.get("ghosts") or []):
+        uv, ok = _project(ghosts["positions"], obs, i)
+        for (u, v), front in zip(uv, ok):
+            if front:
+                cv2.circle(img, (int(round(u)), int(round(v))), 1, colours[stage % 3], -1)
+    if macro.get("segment"):
+        uv, ok = _project(np.asarray(macro["segment"])[:, :3], obs, i)
+        pts = np.round(uv[ok]).astype(np.int32).reshape(-1, 1, 2)
+        if len(pts) > 1:
+            cv2.polylines(img, [pts], False, (60, 110, 255), 1, cv2.LINE_AA)
+    uv, ok = _project(macro["keypose"][:3], obs, i)
+    if ok[0]:
+        colour = (40, 230, 60) if macro["keypose"][7] > 0.5 else (230, 30, 30)
+        cv2.drawMarker(img, (int(round(uv[0, 0])), int(round(uv[0, 1]))), colour, cv2.MARKER_CROSS, 7, 1)
+
+
 def contact_sheet(ep: dict, out: Path) -> Path:
-    """Cameras (rows) x frame 0 and keyframes (columns), with the TCP path projected in."""
+    """Cameras (rows) x frame 0 and keyframes (columns), with the TCP path projected in; for
+    a policy's rollout (harness eval --record) the columns are its macro steps, each with
+    the prediction made there drawn (keypose cross, segment, top ghost points)."""
     import cv2
     from PIL import Image
 
@@ -22,6 +55,7 @@ def contact_sheet(ep: dict, out: Path) -> Path:
     steps = [0] + list(ep["keyframes"]["indices"])
     reasons = ["start"] + list(ep["keyframes"]["reasons"])
     cams = ep["key"]["cameras"]
+    predictions = {m["control_step"]: m for m in ep.get("macro_steps", [])}
     columns = []
     for step, reason in zip(steps, reasons):
         obs = camera_arrays(ep["path"], ep, step)
@@ -29,16 +63,14 @@ def contact_sheet(ep: dict, out: Path) -> Path:
         for i, cam in enumerate(cams):
             img = np.ascontiguousarray(obs["images"][i].copy())
             h, w = img.shape[:2]
-            world_to_cam = np.linalg.inv(obs["camera_to_world"][i])
-            pc = (world_to_cam[:3, :3] @ tcp.T + world_to_cam[:3, 3:4]).T
-            ok = pc[:, 2] > 0.02
-            uv = (obs["intrinsics"][i] @ pc.T).T
-            uv = uv[:, :2] / np.maximum(uv[:, 2:3], 1e-6) - 0.5
+            uv, ok = _project(tcp, obs, i)
             pts = np.round(uv[ok]).astype(np.int32).reshape(-1, 1, 2)
             if len(pts) > 1:
                 cv2.polylines(img, [pts], False, (255, 40, 40), 1, cv2.LINE_AA)
             if ok[step]:
                 cv2.circle(img, tuple(int(v) for v in np.round(uv[step])), 3, (255, 255, 0), -1)
+            if step in predictions:
+                _draw_prediction(img, predictions[step], obs, i)
             scale = max(1, 160 // w)
             img = cv2.resize(img, (w * scale, h * scale), interpolation=cv2.INTER_NEAREST)
             cv2.putText(img, f"{cam}", (3, 12), cv2.FONT_HERSHEY_SIMPLEX, 0.35, (255, 255, 255), 1, cv2.LINE_AA)
@@ -77,6 +109,10 @@ def inspect(path: Path, sheet: Path | None) -> dict:
         "channels": dict(sorted(counts.items())),
         "size_bytes": path.stat().st_size,
     }
+    if ep["key"].get("rollout"):
+        out["rollout"] = {"method": ep["key"].get("method"), "checkpoint_hash": ep["key"].get("checkpoint_hash"),
+                          "success": ep["end"].get("success"), "failure_reason": ep["end"].get("failure_reason"),
+                          "macro_steps": len(ep["macro_steps"])}
     if sheet is not None:
         out["contact_sheet"] = str(contact_sheet(ep, sheet))
     return out

@@ -84,7 +84,7 @@ class EpisodeWriter:
 
     def add(self, topic: str, message: dict, log_ns: int):
         if topic not in self.channels:
-            self._channel(topic, "chained_bench.EpisodeEnd")
+            self._channel(topic, S.TOPIC_SCHEMAS[topic])
         self.w.add_message(self.channels[topic], log_time=log_ns, data=S.encode(message), publish_time=log_ns)
 
     def finish(self):

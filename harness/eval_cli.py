@@ -39,8 +39,12 @@ def make_policy(method: str, checkpoint: str | None, ghost_points=None):
     return p
 
 
-def write_recording(out_dir: Path, key: EpisodeKey, method: str, res, freq: float) -> list[str]:
-    """The rollout's rendered frames as MCAP (demo schemas) and a GIF of the left shoulder camera."""
+def write_recording(out_dir: Path, key: EpisodeKey, method: str, res, freq: float, instruction: str, encoder,
+                    checkpoint_hash: str = "") -> list[str]:
+    """The rollout as an MCAP episode file in the demo schemas (it opens in `harness demos
+    inspect`: the macro steps are its keyframes), plus per macro step the policy's
+    prediction (/policy/macro_step) and the same as Foxglove markers (/policy/markers:
+    keypose, segment, planned path, top ghost points), and a GIF of the left shoulder camera."""
     from PIL import Image
 
     from harness import mcap_schemas as S
@@ -49,15 +53,36 @@ def write_recording(out_dir: Path, key: EpisodeKey, method: str, res, freq: floa
     out_dir.mkdir(parents=True, exist_ok=True)
     stem = f"{key.task}_{method}_v{key.variation}_s{key.seed}"
     cams = res.frames[0][1]["cameras"] if res.frames else []
+    feats, mask = encoder.encode(instruction)
+    frame_steps = sorted({step for step, _ in res.frames})
+    macro = [m for m in res.macro_log if m["macro_step"] > 0]
+    keyframes = [m["control_step"] for m in macro]
+    reasons = [f"macro step {m['macro_step']}" for m in macro]
+    if frame_steps and (not keyframes or frame_steps[-1] > keyframes[-1]):
+        keyframes.append(frame_steps[-1])
+        reasons.append("end")
     mcap_path = out_dir / f"{stem}.mcap"
     with open(mcap_path, "wb") as f:
         w = EpisodeWriter(f, cams)
-        w.add(S.TOPIC_EPISODE, {"task": key.task, "variation": key.variation, "seed": key.seed, "control_freq": freq,
-                                "cameras": cams, "method": method}, 0)
+        w.add(S.TOPIC_EPISODE, {"format_version": S.FORMAT_VERSION, "task": key.task, "variation": key.variation,
+                                "seed": key.seed, "instruction": instruction, "control_freq": freq, "cameras": cams,
+                                "resolution": int(res.frames[0][1]["images"].shape[1]) if res.frames else None,
+                                "method": method, "checkpoint_hash": checkpoint_hash, "rollout": True}, 0)
+        w.add(S.TOPIC_INSTRUCTION, {"text": instruction, "encoder": encoder.name, "tokens": int(feats.shape[0]),
+                                    "features": int(feats.shape[1]), "token_features": S.b64(feats.astype("<f4")),
+                                    "mask": [bool(m) for m in mask]}, 0)
+        w.add(S.TOPIC_KEYFRAMES, {"indices": keyframes, "reasons": reasons}, 0)
+        for state in res.states:
+            ns = S.step_ns(state["step"], freq)
+            w.add(S.TOPIC_ROBOT_STATE, state, ns)
+            w.add(S.TOPIC_TCP, S.pose_in_frame(state["tcp_pose"], "world", state["step"], freq), ns)
         for step, obs in res.frames:
             for topic, msg in _camera_messages(obs, step, freq):
                 w.add(topic, msg, S.step_ns(step, freq))
-            w.add(S.TOPIC_TCP, S.pose_in_frame(obs["proprio"][:7], "world", step, freq), S.step_ns(step, freq))
+        for m in res.macro_log:
+            ns = S.step_ns(m["control_step"], freq)
+            w.add(S.TOPIC_MACRO_STEP, m, ns)
+            w.add(S.TOPIC_MARKERS, S.scene_update(m, m["control_step"], freq), ns)
         w.add(S.TOPIC_END, {"control_steps": res.control_steps, "success": bool(res.success_once),
                             "failure_reason": res.failure_reason}, S.step_ns(res.control_steps, freq))
         w.finish()
@@ -79,18 +104,36 @@ def pending_keys(results_path: str, task: str, method: str, checkpoint_hash: str
     return [k for k in keys if (task, method, checkpoint_hash, camera, k.variation, k.episode_index, k.seed) not in done]
 
 
+def trace_demo_folders(task: str, folders: list[str] | None) -> list[str]:
+    """The demos a trace compares with: those given, else demos/TASK when it holds demos."""
+    if folders:
+        return folders
+    default = Path("demos") / task
+    return [str(default)] if default.is_dir() and any(default.glob("*.mcap")) else []
+
+
 def run_keys(task: str, policy, checkpoint: str | None, keys: list[EpisodeKey], camera_perturb: bool,
-             results_path: str, record: str | None, progress=None, macro_budget: int | None = None) -> None:
-    """Run these episodes of a policy (from make_policy) and append each row as it ends."""
+             results_path: str, record: str | None, progress=None, macro_budget: int | None = None,
+             trace: str | None = None, trace_demos: list[str] | None = None) -> None:
+    """Run these episodes of a policy (from make_policy) and append each row as it ends;
+    with `trace`, also write each episode's per-macro-step trace (harness.trace)."""
     from harness.provenance import git_commit, machine
     from tasks import registry
 
+    tracer = None
+    if trace:
+        from harness.trace import DemoIndex, Tracer, describe
+
+        folders = trace_demo_folders(task, trace_demos)
+        tracer = policy = Tracer(policy, DemoIndex(folders) if folders else None)
+
     method = policy.method
-    rust = getattr(policy, "policy", None)  # the chained_policy.Policy of a RustPolicy
+    inner = tracer.policy if tracer is not None else policy
+    rust = getattr(inner, "policy", None)  # the chained_policy.Policy of a RustPolicy
     resolution = rust.image_size if rust is not None else None
     meta = rust.meta if rust is not None else {}
     commit, host = git_commit(), machine()
-    env = None
+    env = encoder = None
     try:
         for key in keys:
             if env is None or camera_perturb:
@@ -100,7 +143,15 @@ def run_keys(task: str, policy, checkpoint: str | None, keys: list[EpisodeKey], 
                                            camera_perturb_seed=key.seed if camera_perturb else None)
             res = Executor(env, policy, macro_budget=macro_budget, record_every=RECORD_EVERY if record else 0).run(key)
             if record:
-                write_recording(Path(record), key, method, res, float(env.unwrapped.control_freq))
+                if encoder is None:
+                    from harness.text import TextEncoder
+
+                    encoder = TextEncoder()
+                write_recording(Path(record), key, method, res, float(env.unwrapped.control_freq), env.unwrapped.instruction,
+                                encoder, policy.checkpoint_hash)
+            if tracer is not None:
+                path = tracer.write(Path(trace), res)
+                print(f"trace {path}:\n" + describe([json.loads(line) for line in path.read_text().splitlines()]), file=sys.stderr)
             row = {
                 "task": task, "method": method, "checkpoint_hash": policy.checkpoint_hash,
                 "camera": "perturbed" if camera_perturb else "default",
@@ -167,11 +218,11 @@ def main(args) -> int:
     if todo:
         if args.workers <= 1:
             run_keys(args.task, policy, args.checkpoint, todo, args.camera_perturb, args.results, args.record,
-                     progress=lambda row: bar.update(1), macro_budget=args.macro_budget)
+                     progress=lambda row: bar.update(1), macro_budget=args.macro_budget, trace=args.trace, trace_demos=args.trace_demos)
         else:
             shards = [todo[i::args.workers] for i in range(args.workers)]
             jobs = [(args.task, args.method, args.checkpoint, s, args.camera_perturb, args.results, args.record, None,
-                     args.macro_budget) for s in shards if s]
+                     args.macro_budget, args.trace, args.trace_demos) for s in shards if s]
             with mp.get_context("spawn").Pool(len(jobs)) as pool:
                 for n in pool.imap_unordered(_shard, jobs):
                     bar.update(n)

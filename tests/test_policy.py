@@ -217,3 +217,50 @@ def test_bench_train_reports_steps_per_second_and_the_split_of_a_step(demo_dir):
     assert s["steps_per_s"] > 0 and s["threads"] == 1
     r = run("bench", "train", "--preset", "smoke", "--demos", str(demo_dir), "--set", "training.no_such_key=1")
     assert r.returncode == 2 and "no_such_key" in r.stderr
+
+
+def test_eval_record_and_trace_of_a_learned_policy_on_its_training_seed(demo_dir, trained, tmp_path):
+    """`harness eval --record --trace` on a demo's own seed: the rollout opens in `harness
+    demos inspect` (its macro steps as keyframes, predictions drawn on the contact sheet)
+    and the trace compares each macro step with the recorded demo, including what the
+    policy predicts from the recorded observation."""
+    out, _, _ = trained
+    rec, trace = tmp_path / "rec", tmp_path / "trace"
+    r = run("eval", "--task", "close_door", "--method", "act3d_planner", "--checkpoint", str(out), "--episodes", "1",
+            "--seed-start", "0", "--macro-budget", "2", "--results", str(tmp_path / "r.sqlite"),
+            "--record", str(rec), "--trace", str(trace), "--trace-demos", str(demo_dir), "--json")
+    assert r.returncode == 0, r.stderr[-3000:]
+    lines = [json.loads(line) for line in (trace / "close_door_act3d_planner_v0_s0.jsonl").read_text().splitlines()]
+    steps, end = lines[:-1], lines[-1]
+    assert [s["macro_step"] for s in steps] == [0, 1] and end["episode_end"] and end["macro_steps"] == 2
+    first = steps[0]
+    assert len(first["ghosts"]) == 3 and first["ghosts"][0][0]["p"] >= first["ghosts"][0][1]["p"]
+    assert first["nearest_demo_keypose"]["cm"] >= 0
+    gap = first["recorded"]["observation_gap"]
+    # macro step 0 is the episode's initial state: the same scene the demo recorded
+    assert gap["tcp"]["cm"] < 0.1 and gap["image_mean_abs"] < 1.0
+    pred = first["recorded"]["prediction_on_recorded_observation"]
+    assert pred["vs_recorded_keypose"]["cm"] >= 0 and "vs_live_prediction" in pred
+    mcap = rec / "close_door_act3d_planner_v0_s0.mcap"
+    r = run("demos", "inspect", str(mcap), "--json")
+    assert r.returncode == 0, r.stderr[-3000:]
+    info = json.loads(r.stdout)
+    assert info["rollout"]["method"] == "act3d_planner" and info["rollout"]["macro_steps"] == 2
+    assert [k["reason"] for k in info["keyframes"]][0] == "macro step 1"
+    assert info["channels"]["/policy/markers"] == 2 and info["channels"]["/policy/macro_step"] == 2
+    assert Path(info["contact_sheet"]).stat().st_size > 0
+
+
+def test_augmented_training_runs_and_bad_augmentation_is_refused(demo_dir, tmp_path):
+    cfg = smoke(4, log_every=2, checkpoint_every=4)
+    cfg["training"]["augment"] = {"crop_scale": [0.8, 1.1], "proprio_position_std": 0.01, "proprio_rotation_std_deg": 3.0}
+    reports = []
+    cp.train(cfg, [str(demo_dir)], str(tmp_path / "aug"), progress=reports.append)
+    assert all(np.isfinite(r["losses"]["total"]) for r in reports)
+    meta = json.loads((tmp_path / "aug" / "config.json").read_text())
+    assert meta["config"]["training"]["augment"]["crop_scale"] == [0.8, 1.1]
+    for bad, word in [({"crop_scale": [0.2, 1.0]}, "crop_scale"), ({"proprio_rotation_std_deg": -1.0}, "proprio_rotation_std_deg")]:
+        c = smoke(4)
+        c["training"]["augment"] = {**cfg["training"]["augment"], **bad}
+        with pytest.raises(ValueError, match=word):
+            cp.validate_config(c)

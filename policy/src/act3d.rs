@@ -540,6 +540,21 @@ pub struct KeyposePrediction {
     pub quaternion: Tensor, // (B, 4) unit, wxyz, w >= 0
     pub gripper: Tensor,    // (B,) openness probability
     pub stage_positions: [Tensor; 3],
+    /// Per stage, its `TOP_GHOSTS` best-scoring ghost points (B, K, 3) and their softmax
+    /// probabilities among the stage's points (B, K), best first: what a user debugging a
+    /// policy wants drawn.
+    pub top_ghosts: [(Tensor, Tensor); 3],
+}
+
+/// Ghost points per stage reported with a prediction (`KeyposePrediction::top_ghosts`).
+pub const TOP_GHOSTS: i64 = 8;
+
+/// The `TOP_GHOSTS` best of a stage's ghost points (B, N, 3) by score (B, N).
+fn top_ghosts(scores: &Tensor, ghosts: &Tensor) -> (Tensor, Tensor) {
+    let k = TOP_GHOSTS.min(scores.size()[1]);
+    let (p, idx) = scores.softmax(1, Kind::Float).topk(k, 1, true, true);
+    let b = scores.size()[0];
+    (ghosts.gather(1, &idx.unsqueeze(2).expand([b, k, 3], false), false), p)
 }
 
 /// Losses of one batch (Eq. 7's keypose terms).
@@ -732,6 +747,7 @@ impl Act3d {
         let mut position = argmax(&s1, &g1);
         timings.stages_s[0] = t.elapsed().as_secs_f64();
         let mut stage_positions = vec![position.shallow_clone()];
+        let mut tops = vec![top_ghosts(&s1, &g1)];
         let mut query = None;
         for (i, radius) in self.ball_radii.iter().enumerate() {
             let t = std::time::Instant::now();
@@ -739,12 +755,14 @@ impl Act3d {
             let (s, q) = self.stage(i + 1, scene, &ghosts, Some(&position));
             position = argmax(&s, &ghosts);
             stage_positions.push(position.shallow_clone());
+            tops.push(top_ghosts(&s, &ghosts));
             query = Some(q);
             timings.stages_s[i + 1] = t.elapsed().as_secs_f64();
         }
         let (quaternion, grip_logit) = self.rotation_gripper(&query.expect("two fine stages"));
         let [p0, p1, p2]: [Tensor; 3] = stage_positions.try_into().expect("three stages");
-        KeyposePrediction { position, quaternion, gripper: grip_logit.sigmoid(), stage_positions: [p0, p1, p2] }
+        let top_ghosts: [(Tensor, Tensor); 3] = tops.try_into().expect("three stages");
+        KeyposePrediction { position, quaternion, gripper: grip_logit.sigmoid(), stage_positions: [p0, p1, p2], top_ghosts }
     }
 }
 

@@ -117,6 +117,45 @@ pub struct TrainConfig {
     pub log_every: i64,
     pub rotation_weight: f64,
     pub gripper_weight: f64,
+    /// Training-time augmentation; off unless set (checkpoints written before it existed
+    /// load as "off").
+    #[serde(default)]
+    pub augment: AugmentConfig,
+}
+
+/// Training-time augmentation of each batch (crate::augment), drawn per sample and view from
+/// the training seed and step. Targets are never changed: the network learns to map shifted
+/// inputs to the same keypose and segment.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct AugmentConfig {
+    /// Random crop and rescale of each RGB-D view (the paper's augmentation in simulation):
+    /// the side of the window cut from the image, as a fraction of the image side, uniform in
+    /// [min, max], resized back to the image size, with the intrinsics changed to match so
+    /// that lifted points stay metric. Above 1 the view zooms out (pixels beyond the image have
+    /// no depth). [1, 1]: off.
+    pub crop_scale: [f64; 2],
+    /// Standard deviation (m) of Gaussian noise on each axis of the proprioception's TCP position.
+    pub proprio_position_std: f64,
+    /// Standard deviation (degrees) of the angle of a random-axis rotation applied to the
+    /// proprioception's TCP orientation.
+    pub proprio_rotation_std_deg: f64,
+}
+
+impl Default for AugmentConfig {
+    fn default() -> Self {
+        AugmentConfig { crop_scale: [1.0, 1.0], proprio_position_std: 0.0, proprio_rotation_std_deg: 0.0 }
+    }
+}
+
+impl AugmentConfig {
+    pub fn crops(&self) -> bool {
+        self.crop_scale != [1.0, 1.0]
+    }
+
+    pub fn perturbs_proprio(&self) -> bool {
+        self.proprio_position_std > 0.0 || self.proprio_rotation_std_deg > 0.0
+    }
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -185,6 +224,7 @@ impl Config {
                     log_every: 5,
                     rotation_weight: 1.0,
                     gripper_weight: 1.0,
+                    augment: AugmentConfig::default(),
                 },
             },
             "cpu" => Config {
@@ -217,6 +257,7 @@ impl Config {
                     log_every: 25,
                     rotation_weight: 1.0,
                     gripper_weight: 1.0,
+                    augment: AugmentConfig::default(),
                 },
             },
             "paper" => Config {
@@ -251,6 +292,7 @@ impl Config {
                     log_every: 100,
                     rotation_weight: 1.0,
                     gripper_weight: 1.0,
+                    augment: AugmentConfig::default(),
                 },
             },
             other => return Err(ConfigError(format!("unknown preset '{other}'; presets: {}", PRESETS.join(", ")))),
@@ -363,6 +405,17 @@ impl Config {
         }
         if !(t.learning_rate.is_finite() && t.learning_rate > 0.0) || !(t.weight_decay.is_finite() && t.weight_decay >= 0.0) {
             return err(format!("training: learning_rate must be positive and weight_decay >= 0, got {} and {}", t.learning_rate, t.weight_decay));
+        }
+        let a = &t.augment;
+        let [lo, hi] = a.crop_scale;
+        if !(lo.is_finite() && hi.is_finite() && 0.5 <= lo && lo <= hi && hi <= 1.5) {
+            return err(format!("training.augment.crop_scale: [min, max] with 0.5 <= min <= max <= 1.5 ([1, 1] = off), got {:?}", a.crop_scale));
+        }
+        if !(a.proprio_position_std.is_finite() && (0.0..=0.1).contains(&a.proprio_position_std)) {
+            return err(format!("training.augment.proprio_position_std: metres in [0, 0.1], got {}", a.proprio_position_std));
+        }
+        if !(a.proprio_rotation_std_deg.is_finite() && (0.0..=45.0).contains(&a.proprio_rotation_std_deg)) {
+            return err(format!("training.augment.proprio_rotation_std_deg: degrees in [0, 45], got {}", a.proprio_rotation_std_deg));
         }
         Ok(())
     }

@@ -4,11 +4,12 @@
 //! ghost-point keypose head, losses), `diffusion` (DDPM schedules and sampler),
 //! `denoiser` (the local trajectory diffuser), `train` (AdamW training, resumable), `checkpoint`
 //! (safetensors + config.json), `policy` (load + act), `geometry` (poses, SE(3), camera
-//! unprojection), `dataset` (MCAP episode files into training samples), `rng`, `probe` (a
+//! unprojection), `augment` (training-time crops of RGB-D views, proprioception noise), `dataset` (MCAP episode files into training samples), `rng`, `probe` (a
 //! tiny forward pass for `harness doctor`), and, with the `python` feature, the pyo3
 //! module `chained_policy` (conversion and errors only).
 
 pub mod act3d;
+pub mod augment;
 pub mod checkpoint;
 pub mod config;
 pub mod dataset;

@@ -143,8 +143,35 @@ pub struct KeyposeAction {
     pub gripper: f64,
     /// S x 8 (xyz, quaternion wxyz, gripper); None for act3d_planner.
     pub segment: Option<Vec<[f64; 8]>>,
+    /// Per ghost stage, its best ghost points (xyz) and their probabilities, best first;
+    /// empty for a method without a keypose head.
+    pub ghosts: Vec<GhostStageTop>,
     pub timings: KeyposeTimings,
     pub total_s: f64,
+}
+
+/// One ghost stage's best-scoring points of a prediction.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct GhostStageTop {
+    pub positions: Vec<[f64; 3]>,
+    pub probabilities: Vec<f64>,
+}
+
+/// Row i of a (B, K, 3) position and (B, K) probability tensor pair.
+fn stage_tops(tops: &[(Tensor, Tensor); 3], n: usize) -> Result<Vec<Vec<GhostStageTop>>, PolicyError> {
+    let mut out = vec![Vec::new(); n];
+    for (pos, prob) in tops {
+        let k = prob.size()[1] as usize;
+        let p = Vec::<f32>::try_from(pos.to_kind(Kind::Float).flatten(0, -1).to_device(Device::Cpu))?;
+        let q = Vec::<f32>::try_from(prob.to_kind(Kind::Float).flatten(0, -1).to_device(Device::Cpu))?;
+        for (i, row) in out.iter_mut().enumerate() {
+            row.push(GhostStageTop {
+                positions: (0..k).map(|j| std::array::from_fn(|c| p[(i * k + j) * 3 + c] as f64)).collect(),
+                probabilities: (0..k).map(|j| q[i * k + j] as f64).collect(),
+            });
+        }
+    }
+    Ok(out)
 }
 
 /// The device the policy runs on: CUDA where present, else CPU.
@@ -218,7 +245,7 @@ impl Policy {
         let cfg = self.config();
         let ws = self.meta.workspace;
         let n = observations.len();
-        let (position, quaternion, gripper, segments, timings) = tch::no_grad(|| -> Result<_, PolicyError> {
+        let (position, quaternion, gripper, segments, ghosts, timings) = tch::no_grad(|| -> Result<_, PolicyError> {
             let b = batch(observations, self.vs.device());
             let mut timings = KeyposeTimings::default();
             let t = Instant::now();
@@ -226,8 +253,10 @@ impl Policy {
             let _ = scene.coarse.sum(Kind::Float).double_value(&[]); // finish the work before timing
             timings.encoder_s = t.elapsed().as_secs_f64();
             let mut rng = self.rng.borrow_mut();
+            let mut ghosts = vec![Vec::new(); n];
             let keypose = if cfg.has_keypose_head() {
                 let pred = self.model.predict(&mut rng, &scene, &ws, self.inference_points, &mut timings);
+                ghosts = stage_tops(&pred.top_ghosts, n)?;
                 Some(Tensor::cat(&[pred.position, pred.quaternion, pred.gripper.unsqueeze(1)], 1))
             } else {
                 None
@@ -266,6 +295,7 @@ impl Policy {
                 kp.iter().map(|k| [k[3], k[4], k[5], k[6]]).collect::<Vec<_>>(),
                 kp.iter().map(|k| k[7]).collect::<Vec<_>>(),
                 segments,
+                ghosts,
                 timings,
             ))
         })?;
@@ -276,6 +306,7 @@ impl Policy {
                 quaternion: quaternion[i],
                 gripper: gripper[i],
                 segment: segments.as_ref().map(|s| s[i].clone()),
+                ghosts: ghosts[i].clone(),
                 timings: timings.clone(),
                 total_s,
             })
@@ -492,6 +523,14 @@ mod tests {
         let qn: f64 = a.quaternion.iter().map(|v| v * v).sum();
         assert!((qn - 1.0).abs() < 1e-5 && a.quaternion[0] >= 0.0);
         assert!((0.0..=1.0).contains(&a.gripper));
+        // each stage's best ghost points, best first; the keypose is the last stage's best
+        assert_eq!(a.ghosts.len(), 3);
+        for g in &a.ghosts {
+            assert!(!g.positions.is_empty() && g.positions.len() == g.probabilities.len());
+            assert!(g.probabilities.windows(2).all(|w| w[0] >= w[1]) && g.probabilities.iter().sum::<f64>() <= 1.0 + 1e-6);
+        }
+        let best = a.ghosts[2].positions[0];
+        assert!((0..3).all(|c| (best[c] - a.position[c]).abs() < 1e-6), "{best:?} vs {:?}", a.position);
         let mut bad = o.clone();
         bad.depth[17] = f32::NAN;
         assert!(p.act(&bad).err().unwrap().to_string().contains("depth: non-finite"));

@@ -6,7 +6,7 @@ use numpy::ndarray::{Array, ArrayD, IxDyn};
 use numpy::{IntoPyArray, PyArrayDyn, PyReadonlyArrayDyn, PyUntypedArrayMethods};
 use pyo3::exceptions::{PyTypeError, PyValueError};
 use pyo3::prelude::*;
-use pyo3::types::PyDict;
+use pyo3::types::{PyDict, PyList};
 
 use crate::geometry::{self, check_finite, GeometryError, Intrinsics, Pose};
 
@@ -440,6 +440,15 @@ fn action_dict<'py>(py: Python<'py>, a: &crate::policy::KeyposeAction) -> PyResu
     } else {
         d.set_item("segment", py.None())?;
     }
+    let ghosts = PyList::empty(py);
+    for g in &a.ghosts {
+        let s = PyDict::new(py);
+        let k = g.positions.len();
+        s.set_item("positions", ArrayD::from_shape_vec(IxDyn(&[k, 3]), g.positions.iter().flatten().copied().collect()).expect("ghost shape").into_pyarray(py))?;
+        s.set_item("probabilities", g.probabilities.clone().into_pyarray(py))?;
+        ghosts.append(s)?;
+    }
+    d.set_item("ghosts", ghosts)?;
     let t = PyDict::new(py);
     t.set_item("encoder_s", a.timings.encoder_s)?;
     for (i, s) in a.timings.stages_s.iter().enumerate() {

@@ -11,8 +11,9 @@ use std::time::Instant;
 use tch::{nn, Device, Tensor};
 
 use crate::act3d::{LiftedPoints, Workspace};
+use crate::augment;
 use crate::checkpoint::{self, CheckpointMeta, DataInfo};
-use crate::config::Config;
+use crate::config::{AugmentConfig, Config};
 use crate::dataset::{self, Sample};
 use crate::error::PolicyError;
 use crate::laps::Laps;
@@ -254,15 +255,24 @@ pub struct TrainSet {
 /// Samples as stacked rows: images (N, C, H, W, 3) uint8, the token positions lifted from
 /// depth (which depend on the sample only, so they are not recomputed per step), proprio
 /// (N, 8), instruction tokens (N, L, D) and mask (N, L), and each sample's target keypose
-/// (N, 8) and segment (N, S, 8). A training batch is the same with N = batch size.
+/// (N, 8) and segment (N, S, 8). A training batch is the same with N = batch size. With crop
+/// augmentation the raw views (`RawViews`) are kept too: a cropped view is lifted anew.
 struct TrainRows {
     images: Tensor,
     lifted: LiftedPoints,
+    views: Option<RawViews>,
     proprio: Tensor,
     instruction: Tensor,
     instruction_mask: Tensor,
     keyposes: Tensor,
     segments: Tensor,
+}
+
+/// Depth (N, C, H, W), intrinsics (N, C, 3, 3) and camera_to_world (N, C, 4, 4).
+struct RawViews {
+    depth: Tensor,
+    intrinsics: Tensor,
+    camera_to_world: Tensor,
 }
 
 impl TrainRows {
@@ -273,6 +283,7 @@ impl TrainRows {
         TrainRows {
             images: pick(&self.images),
             lifted: self.lifted.index_select(&idx).to_device(device),
+            views: self.views.as_ref().map(|v| RawViews { depth: pick(&v.depth), intrinsics: pick(&v.intrinsics), camera_to_world: pick(&v.camera_to_world) }),
             proprio: pick(&self.proprio),
             instruction: pick(&self.instruction),
             instruction_mask: pick(&self.instruction_mask),
@@ -296,10 +307,17 @@ impl TrainSet {
         let segments: Vec<f32> = samples.iter().flat_map(|s| s.segment.iter().flat_map(|p| p.map(|v| v as f32))).collect();
         // stacked in chunks: lifting holds every pixel's xyz of a chunk at once
         let (mut images, mut lifted, mut proprio, mut instruction, mut mask) = (Vec::new(), Vec::new(), Vec::new(), Vec::new(), Vec::new());
+        let (mut depth, mut intrinsics, mut camera_to_world) = (Vec::new(), Vec::new(), Vec::new());
+        let keep_views = cfg.training.augment.crops();
         for chunk in observations.chunks(16) {
             let refs: Vec<&Observation> = chunk.iter().collect();
             let b = batch(&refs, Device::Cpu);
             lifted.push(LiftedPoints::of(&b.depth, &b.intrinsics, &b.camera_to_world));
+            if keep_views {
+                depth.push(b.depth);
+                intrinsics.push(b.intrinsics);
+                camera_to_world.push(b.camera_to_world);
+            }
             images.push(b.images);
             proprio.push(b.proprio);
             instruction.push(b.instruction);
@@ -308,6 +326,7 @@ impl TrainSet {
         let rows = TrainRows {
             images: Tensor::cat(&images, 0),
             lifted: LiftedPoints::cat(&lifted),
+            views: keep_views.then(|| RawViews { depth: Tensor::cat(&depth, 0), intrinsics: Tensor::cat(&intrinsics, 0), camera_to_world: Tensor::cat(&camera_to_world, 0) }),
             proprio: Tensor::cat(&proprio, 0),
             instruction: Tensor::cat(&instruction, 0),
             instruction_mask: Tensor::cat(&mask, 0),
@@ -359,6 +378,27 @@ fn keypose_only_steps(cfg: &Config, from_keypose_checkpoint: bool) -> i64 {
     }
 }
 
+/// Augmentation draws from its own stream, so turning it on leaves batch order and ghost
+/// points as they were.
+const AUGMENT_STREAM: u64 = 0xA060_0000_0000_0000;
+
+/// `training.augment` applied to a batch (crate::augment): cropped views lifted anew,
+/// perturbed proprioception; targets untouched.
+fn augment_batch(b: &mut TrainRows, a: &AugmentConfig, rng: &mut Rng) {
+    if let Some(v) = &b.views {
+        let s = v.depth.size();
+        let (n, c, h, w) = (s[0], s[1], s[2], s[3]);
+        let crops = augment::draw_crops(rng, (n * c) as usize, a.crop_scale);
+        let (images, depth, intrinsics) = augment::crop_views(&b.images.view([n * c, h, w, 3]), &v.depth.view([n * c, h, w]), &v.intrinsics.view([n * c, 3, 3]), &crops);
+        let depth = depth.view([n, c, h, w]);
+        b.lifted = LiftedPoints::of(&depth, &intrinsics.view([n, c, 3, 3]), &v.camera_to_world);
+        b.images = images.view([n, c, h, w, 3]);
+    }
+    if a.perturbs_proprio() {
+        b.proprio = augment::perturb_proprio(&b.proprio, rng, a.proprio_position_std, a.proprio_rotation_std_deg);
+    }
+}
+
 /// One training step after another over a `TrainSet`.
 struct Trainer<'a> {
     cfg: &'a Config,
@@ -378,9 +418,11 @@ impl Trainer<'_> {
         let workspace = set.workspace;
         let device = policy.vs.device();
         let idx = batch_indices(cfg.training.seed, step, cfg.training.batch_size as usize, set.len());
-        let b = set.batch(&idx, device);
-        let (target, seg) = (&b.keyposes, &b.segments);
+        let mut b = set.batch(&idx, device);
         laps.lap("data assembly");
+        augment_batch(&mut b, &cfg.training.augment, &mut Rng::new(cfg.training.seed ^ AUGMENT_STREAM, step as u64));
+        laps.lap("augmentation");
+        let (target, seg) = (&b.keyposes, &b.segments);
         let mut rng = Rng::new(cfg.training.seed, step as u64);
         let encoded = policy.model.encode_lifted(&b.images, b.lifted, &b.proprio, &b.instruction, &b.instruction_mask, laps);
         let (scene, leaves) = if split_backward { encoded.detached() } else { (encoded, Vec::new()) };

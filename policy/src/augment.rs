@@ -1,0 +1,189 @@
+//! Training-time augmentation of a batch (config: `training.augment`), so that the network
+//! meets the small shifts closed loop brings (the live arm a few millimetres and degrees off
+//! the recorded one, the scene seen at another scale):
+//! - random crop and rescale of each RGB-D view, the paper's augmentation in simulation: a
+//!   window of side `scale` x the image (|offset| <= |1 - scale|) is resampled to the image
+//!   size, colour bilinearly and depth by nearest pixel (no mixed depths across edges), and
+//!   the intrinsics change with it, so every pixel's lifted point stays where it was in the
+//!   world;
+//! - Gaussian noise on the proprioception's TCP position and a random-axis rotation of its
+//!   orientation.
+//! Targets (keypose, segment) are never changed. Draws come from the caller's `Rng`, so a
+//! step's augmentation is a pure function of (training seed, step).
+
+use nalgebra::{Quaternion, Unit, UnitQuaternion, Vector3};
+use tch::{Kind, Tensor};
+
+use crate::rng::Rng;
+
+/// One view's crop window: side `scale` (fraction of the image side) and centre offset
+/// (`tx`, `ty`) in normalised image coordinates ([-1, 1] spans the image).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Crop {
+    pub scale: f64,
+    pub tx: f64,
+    pub ty: f64,
+}
+
+/// `n` crop windows with scale uniform in [lo, hi] and offsets uniform within |1 - scale|
+/// (a zoom-in window stays inside the image; a zoom-out window contains it).
+pub fn draw_crops(rng: &mut Rng, n: usize, [lo, hi]: [f64; 2]) -> Vec<Crop> {
+    (0..n)
+        .map(|_| {
+            let scale = lo + (hi - lo) * rng.uniform();
+            let room = (1.0 - scale).abs();
+            let tx = room * (2.0 * rng.uniform() - 1.0);
+            let ty = room * (2.0 * rng.uniform() - 1.0);
+            Crop { scale, tx, ty }
+        })
+        .collect()
+}
+
+/// Views cropped and rescaled: images (N, H, W, 3) uint8, depth (N, H, W) metres (0 = no
+/// return), intrinsics (N, 3, 3), one `Crop` per view. Returns the same three, changed.
+///
+/// With pixel centres at u + 0.5 (as `act3d::unproject` and grid sampling without aligned
+/// corners), output pixel coordinate c samples the input at s c + (1 - s + t) W / 2, so the
+/// new intrinsics are A K with A = [[1/s, 0, -(1 - s + tx) W / 2s], [0, 1/s, -(1 - s + ty) H / 2s], [0, 0, 1]].
+pub fn crop_views(images: &Tensor, depth: &Tensor, intrinsics: &Tensor, crops: &[Crop]) -> (Tensor, Tensor, Tensor) {
+    let s = depth.size();
+    let (n, h, w) = (s[0], s[1], s[2]);
+    assert_eq!(n as usize, crops.len(), "one crop per view");
+    let device = depth.device();
+    let theta: Vec<f32> = crops.iter().flat_map(|c| [c.scale, 0.0, c.tx, 0.0, c.scale, c.ty].map(|v| v as f32)).collect();
+    let theta = Tensor::from_slice(&theta).view([n, 2, 3]).to_device(device);
+    let grid = Tensor::affine_grid_generator(&theta, [n, 1, h, w], false);
+    const BILINEAR: i64 = 0;
+    const NEAREST: i64 = 1;
+    const ZEROS: i64 = 0;
+    let rgb = images.permute([0, 3, 1, 2]).to_kind(Kind::Float);
+    let rgb = Tensor::grid_sampler(&rgb, &grid, BILINEAR, ZEROS, false).round().clamp(0.0, 255.0).to_kind(Kind::Uint8);
+    let rgb = rgb.permute([0, 2, 3, 1]).contiguous();
+    let d = Tensor::grid_sampler(&depth.to_kind(Kind::Float).unsqueeze(1), &grid, NEAREST, ZEROS, false).squeeze_dim(1);
+    let a: Vec<f32> = crops
+        .iter()
+        .flat_map(|c| {
+            let s = c.scale;
+            [1.0 / s, 0.0, -(1.0 - s + c.tx) * w as f64 / (2.0 * s), 0.0, 1.0 / s, -(1.0 - s + c.ty) * h as f64 / (2.0 * s), 0.0, 0.0, 1.0].map(|v| v as f32)
+        })
+        .collect();
+    let a = Tensor::from_slice(&a).view([n, 3, 3]).to_device(device);
+    let k = a.matmul(&intrinsics.to_kind(Kind::Float));
+    (rgb, d, k)
+}
+
+/// Proprioception (B, 8: xyz, quaternion wxyz, gripper) with Gaussian noise of
+/// `position_std` metres per axis on xyz and the orientation turned by a rotation about a
+/// uniformly random axis whose angle is Gaussian with `rotation_std_deg` degrees; the
+/// quaternion is kept unit with w >= 0, as the executor reports it; the gripper is unchanged.
+pub fn perturb_proprio(proprio: &Tensor, rng: &mut Rng, position_std: f64, rotation_std_deg: f64) -> Tensor {
+    let b = proprio.size()[0];
+    let rows: Vec<f32> = Vec::<f32>::try_from(proprio.to_kind(Kind::Float).to_device(tch::Device::Cpu).contiguous().view([-1])).expect("proprio is a float tensor");
+    let mut out = Vec::with_capacity(rows.len());
+    for r in rows.chunks(8) {
+        let mut p = [r[0] as f64, r[1] as f64, r[2] as f64];
+        for v in &mut p {
+            *v += position_std * rng.normal();
+        }
+        let q = UnitQuaternion::from_quaternion(Quaternion::new(r[3] as f64, r[4] as f64, r[5] as f64, r[6] as f64));
+        let axis = Vector3::new(rng.normal(), rng.normal(), rng.normal());
+        let angle = rotation_std_deg.to_radians() * rng.normal();
+        let turned = match Unit::try_new(axis, 1e-9) {
+            Some(axis) if angle != 0.0 => UnitQuaternion::from_axis_angle(&axis, angle) * q,
+            _ => q,
+        };
+        let c = turned.into_inner().coords; // (x, y, z, w)
+        let sign = if c[3] < 0.0 { -1.0 } else { 1.0 };
+        out.extend([p[0], p[1], p[2], sign * c[3], sign * c[0], sign * c[1], sign * c[2], r[7] as f64].map(|v| v as f32));
+    }
+    Tensor::from_slice(&out).view([b, 8]).to_device(proprio.device())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::act3d::unproject;
+
+    fn intrinsics(n: i64, f: f64, cx: f64, cy: f64) -> Tensor {
+        Tensor::from_slice(&[f as f32, 0.0, cx as f32, 0.0, f as f32, cy as f32, 0.0, 0.0, 1.0]).view([1, 3, 3]).repeat([n, 1, 1])
+    }
+
+    #[test]
+    fn identity_crop_changes_nothing() {
+        let (n, h, w) = (2, 16, 24);
+        let images = Tensor::randint(256, [n, h, w, 3], (Kind::Uint8, tch::Device::Cpu));
+        let depth = Tensor::rand([n, h, w], (Kind::Float, tch::Device::Cpu)) + 0.5;
+        let k = intrinsics(n, 20.0, 12.0, 8.0);
+        let crops = vec![Crop { scale: 1.0, tx: 0.0, ty: 0.0 }; n as usize];
+        let (i2, d2, k2) = crop_views(&images, &depth, &k, &crops);
+        assert!(i2.equal(&images));
+        assert!(d2.equal(&depth));
+        assert!(k2.allclose(&k, 1e-6, 1e-6, false));
+    }
+
+    /// A wall facing the camera at 1.5 m: every pixel of a cropped view must lift onto the
+    /// wall at the same world point as the original view's ray through the pixel's source
+    /// location (the crop moves which part of the world a pixel sees, not where it is).
+    #[test]
+    fn cropped_views_lift_to_the_same_world_points() {
+        let (n, h, w) = (3, 32, 40);
+        let images = Tensor::zeros([n, h, w, 3], (Kind::Uint8, tch::Device::Cpu));
+        let depth = Tensor::full([n, h, w], 1.5, (Kind::Float, tch::Device::Cpu));
+        let k = intrinsics(n, 30.0, 21.0, 15.5);
+        let pose = Tensor::eye(4, (Kind::Float, tch::Device::Cpu)).unsqueeze(0).repeat([n, 1, 1]);
+        let crops = vec![Crop { scale: 0.8, tx: 0.15, ty: -0.1 }, Crop { scale: 0.6, tx: -0.3, ty: 0.4 }, Crop { scale: 1.0, tx: 0.0, ty: 0.0 }];
+        let (_, d2, k2) = crop_views(&images, &depth, &k, &crops);
+        let (xyz, valid) = unproject(&d2, &k2, &pose);
+        assert!(bool::try_from(valid.all()).unwrap(), "a zoom-in window has depth everywhere");
+        for (i, c) in crops.iter().enumerate() {
+            for (v, u) in [(0i64, 0i64), (5, 31), (h - 1, w - 1), (17, 3)] {
+                // the source location of output pixel (u, v) in the original view
+                let (cu, cv) = (u as f64 + 0.5, v as f64 + 0.5);
+                let su = c.scale * cu + (1.0 - c.scale + c.tx) * w as f64 / 2.0;
+                let sv = c.scale * cv + (1.0 - c.scale + c.ty) * h as f64 / 2.0;
+                let expected = [(su - 21.0) / 30.0 * 1.5, (sv - 15.5) / 30.0 * 1.5, 1.5];
+                let got = Vec::<f32>::try_from(xyz.get(i as i64).get(v).get(u)).unwrap();
+                for a in 0..3 {
+                    assert!((got[a] as f64 - expected[a]).abs() < 1e-4, "view {i} pixel ({u}, {v}) axis {a}: {got:?} vs {expected:?}");
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn zooming_out_leaves_the_border_without_depth() {
+        let (n, h, w) = (1, 16, 16);
+        let depth = Tensor::ones([n, h, w], (Kind::Float, tch::Device::Cpu));
+        let images = Tensor::full([n, h, w, 3], 200, (Kind::Uint8, tch::Device::Cpu));
+        let (i2, d2, _) = crop_views(&images, &depth, &intrinsics(n, 10.0, 8.0, 8.0), &[Crop { scale: 1.25, tx: 0.0, ty: 0.0 }]);
+        assert_eq!(d2.get(0).get(0).get(0).double_value(&[]), 0.0);
+        assert_eq!(d2.get(0).get(8).get(8).double_value(&[]), 1.0);
+        assert_eq!(i2.get(0).get(8).get(8).get(0).int64_value(&[]), 200);
+    }
+
+    #[test]
+    fn proprio_noise_has_the_asked_spread_and_keeps_unit_quaternions() {
+        let b = 4000;
+        let row = [0.1f32, -0.2, 0.3, 0.0, 1.0, 0.0, 0.0, 0.7];
+        let proprio = Tensor::from_slice(&row).view([1, 8]).repeat([b, 1]);
+        let mut rng = Rng::new(3, 4);
+        let out = perturb_proprio(&proprio, &mut rng, 0.01, 3.0);
+        let v = Vec::<f32>::try_from(out.view([-1])).unwrap();
+        let (mut dx2, mut angle2) = (0.0, 0.0);
+        for r in v.chunks(8) {
+            dx2 += ((r[0] - row[0]) as f64).powi(2);
+            let qn = r[3..7].iter().map(|x| (*x as f64).powi(2)).sum::<f64>().sqrt();
+            assert!((qn - 1.0).abs() < 1e-5 && r[3] >= 0.0);
+            assert_eq!(r[7], row[7]);
+            // angle between the turned and the original orientation (original = (0, 1, 0, 0))
+            let dot = (r[4] as f64).abs().min(1.0);
+            angle2 += (2.0 * dot.acos()).to_degrees().powi(2);
+        }
+        let pos_std = (dx2 / b as f64).sqrt();
+        let ang_rms = (angle2 / b as f64).sqrt();
+        assert!((pos_std - 0.01).abs() < 0.001, "position std {pos_std}");
+        assert!((ang_rms - 3.0).abs() < 0.3, "rotation angle rms {ang_rms}");
+        let none = perturb_proprio(&proprio, &mut rng, 0.0, 0.0);
+        assert!(none.allclose(&proprio, 1e-6, 1e-6, false));
+    }
+}
