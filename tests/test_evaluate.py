@@ -96,10 +96,11 @@ def test_failures_are_recorded_with_their_reason(env, monkeypatch):
             p = np.array([0.0, 0.0, 0.3, 0.0, 1.0, 0.0, 0.0, 1.0])
             return MacroAction(keypose=p, segment=np.repeat(p[None], 50, axis=0))
 
-    import torch
-
-    robot = env.unwrapped.agent.robot
-    monkeypatch.setattr(robot, "get_qpos", lambda: torch.full((1, 9), float("nan")))
+    # the physics blows up in a control step: from then on the robot state (as harness.control
+    # reads it, from PhysX) is NaN
+    blown, step, qpos = [], env.step, control.qpos
+    monkeypatch.setattr(env, "step", lambda action: (blown.append(True), step(action))[1])
+    monkeypatch.setattr(control, "qpos", lambda e: np.full(9, np.nan) if blown else qpos(e))
     r = Executor(env, Fixed(), macro_budget=2).run(key())
     assert r.failure_reason == "sim_unstable", r.failure_detail
     monkeypatch.undo()
