@@ -109,6 +109,13 @@ def gripper_openness(env) -> float:
     return float(np.clip((q[-1] + q[-2]) / (2 * FINGER_OPEN), 0.0, 1.0))
 
 
+def rotation_angle_deg(q1, q2):
+    """The rotation angle (degrees) between wxyz quaternions, q and -q alike; over the last
+    axis, so (N, 4) arrays give N angles."""
+    dot = np.clip(np.abs(np.sum(np.asarray(q1, dtype=np.float64) * np.asarray(q2, dtype=np.float64), axis=-1)), 0.0, 1.0)
+    return np.degrees(2.0 * np.arccos(dot))
+
+
 def _q_conj(q: np.ndarray) -> np.ndarray:
     return np.array([q[0], -q[1], -q[2], -q[3]])
 

@@ -133,7 +133,8 @@ def run_keys(task: str, policy, checkpoint: str | None, keys: list[EpisodeKey], 
     resolution = rust.image_size if rust is not None else None
     meta = rust.meta if rust is not None else {}
     commit, host = git_commit(), machine()
-    env = encoder = None
+    env = None
+    encoder = getattr(inner, "encoder", None)  # a RustPolicy's text encoder; loaded on demand otherwise
     try:
         for key in keys:
             if env is None or camera_perturb:

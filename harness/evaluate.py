@@ -134,23 +134,19 @@ class RustPolicy:
         if getattr(self, "_twin", None) is None:
             self._twin = cp.Policy.load(self.checkpoint)
             self._twin.ghost_points = self.policy.ghost_points
-        idx = [sample["cameras"].index(c) for c in self.cameras]
-        obs = {"images": sample["images"][idx], "depth": sample["depth"][idx], "intrinsics": sample["intrinsics"][idx],
-               "camera_to_world": sample["camera_to_world"][idx], "proprio": sample["proprio"],
-               "instruction_tokens": sample["instruction_tokens"], "instruction_mask": sample["instruction_mask"]}
+        obs = self.inputs(sample, sample["proprio"], sample["instruction_tokens"], sample["instruction_mask"])
         return np.asarray(self._twin.act(obs)["keypose"])
 
+    def inputs(self, views: dict, proprio, tokens, mask) -> dict:
+        """What Policy.act reads: the policy's cameras out of `views` (images, depth,
+        intrinsics, camera_to_world and their `cameras` names), the proprio and instruction."""
+        idx = [views["cameras"].index(c) for c in self.cameras]
+        return {"images": views["images"][idx], "depth": views["depth"][idx].astype(np.float32),
+                "intrinsics": views["intrinsics"][idx], "camera_to_world": views["camera_to_world"][idx],
+                "proprio": proprio, "instruction_tokens": tokens, "instruction_mask": mask}
+
     def act(self, observation: dict) -> MacroAction:
-        idx = [observation["cameras"].index(c) for c in self.cameras]
-        obs = {
-            "images": observation["images"][idx],
-            "depth": observation["depth"][idx].astype(np.float32),
-            "intrinsics": observation["intrinsics"][idx],
-            "camera_to_world": observation["camera_to_world"][idx],
-            "proprio": observation["proprio"],
-            "instruction_tokens": self.instruction[0],
-            "instruction_mask": self.instruction[1],
-        }
+        obs = self.inputs(observation, observation["proprio"], *self.instruction)
         out = self.policy.act(obs)
         ghosts = [{"positions": np.asarray(g["positions"]).tolist(), "probabilities": np.asarray(g["probabilities"]).tolist()}
                   for g in out.get("ghosts", [])]

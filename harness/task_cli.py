@@ -226,8 +226,7 @@ def controller_tracking(task: str, seed: int, controller: str, reference: str = 
         env.close()
     replay_tcp = np.asarray(replay_tcp)
     mm = np.linalg.norm(replay_tcp[:, :3] - reference_tcp[:, :3], axis=1) * 1e3
-    dot = np.clip(np.abs(np.sum(replay_tcp[:, 3:] * reference_tcp[:, 3:], axis=1)), 0.0, 1.0)
-    deg = np.degrees(2.0 * np.arccos(dot))
+    deg = control.rotation_angle_deg(replay_tcp[:, 3:], reference_tcp[:, 3:])
     return {"task": task, "seed": seed, "controller": controller, "reference": reference, "steps": len(commands),
             "reference_solved": bool(result.success_once), "replay_solved": bool(solved),
             "position_mm_median": round(float(np.median(mm)), 3), "position_mm_p95": round(float(np.percentile(mm, 95)), 3),

@@ -17,21 +17,15 @@ from pathlib import Path
 
 import numpy as np
 
-from harness.control import quat_wxyz_to_rotation
+from harness.control import rotation_angle_deg
 
 _EPISODE = re.compile(r"_v(\d+)_s(\d+)(?:\.mcap)?$")
-
-
-def angle_deg(q1, q2) -> float:
-    """The rotation angle between two wxyz quaternions (q and -q alike)."""
-    d = abs(float(np.dot(np.asarray(q1, float), np.asarray(q2, float))))
-    return float(np.degrees(2 * np.arccos(min(1.0, d))))
 
 
 def pose_gap(a, b) -> dict:
     """Position (cm) and rotation (degrees) between two poses (xyz + wxyz ...)."""
     a, b = np.asarray(a, float), np.asarray(b, float)
-    return {"cm": round(float(np.linalg.norm(a[:3] - b[:3])) * 100, 3), "deg": round(angle_deg(a[3:7], b[3:7]), 3)}
+    return {"cm": round(float(np.linalg.norm(a[:3] - b[:3])) * 100, 3), "deg": round(float(rotation_angle_deg(a[3:7], b[3:7])), 3)}
 
 
 class DemoIndex:
