@@ -48,6 +48,12 @@ def build_parser() -> argparse.ArgumentParser:
                    help="two-mode demos: free moves pass M metres to one side of their midpoint (default 0: off)")
     p.add_argument("--detour-sign", type=int, choices=(-1, 1), default=None,
                    help="the detour's side: +1 over the straight line, -1 under it (default: drawn from each seed)")
+    p.add_argument("--posture-noise", type=float, default=0.0, metavar="RAD",
+                   help="DART-style: each planned move's IK starts from the arm joints plus Gaussian noise of this "
+                        "std (rad), reaching the same hand pose in other arm postures (default 0: off)")
+    p.add_argument("--pose-noise", type=float, nargs=2, default=(0.0, 0.0), metavar=("M", "DEG"),
+                   help="DART-style: each planned move's goal displaced by Gaussian noise of this std (m per axis, "
+                        "degrees of rotation); the expert's next segments correct it (default 0 0: off)")
     _add_json(p)
     p = d.add_parser("inspect", help="episode key, keyframes, channels, and a contact-sheet PNG")
     p.add_argument("path")
@@ -81,7 +87,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--title", default=None)
     p = sub.add_parser("eval", help="closed-loop episodes of a policy on a task, into the results store")
     p.add_argument("--task", required=True)
-    p.add_argument("--method", required=True, choices=["chained_diffuser", "act3d_planner", "act3d_regression", "openloop_diffusion", "expert"])
+    p.add_argument("--method", required=True, choices=["chained_diffuser", "act3d_planner", "act3d_regression", "openloop_diffusion", "expert",
+                                                       "expert_keyposes"],
+                   help="expert_keyposes: the expert's keyposes reached as act3d_planner reaches its own (its ceiling)")
     p.add_argument("--checkpoint", default=None, help="checkpoint folder (not for --method expert)")
     p.add_argument("--episodes", type=int, default=10)
     p.add_argument("--camera-perturb", action="store_true", help="shoulder cameras turned 20-30 deg (paper Table 4)")

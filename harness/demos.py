@@ -122,7 +122,8 @@ def detour_side(seed: int) -> int:
 
 
 def record_episode(env, task: str, variation: int, seed: int, out_dir: Path, all_frames: bool, encoder,
-                   detour: float = 0.0, detour_sign: int | None = None) -> RecordOutcome:
+                   detour: float = 0.0, detour_sign: int | None = None, perturbation=None) -> RecordOutcome:
+    """`perturbation`: a tasks.expert.Perturbation whose draws are seeded here by the episode's seed."""
     from harness.observation import rig_observation
     from tasks.expert import ExpertRunner
 
@@ -132,7 +133,9 @@ def record_episode(env, task: str, variation: int, seed: int, out_dir: Path, all
     u.skip_observation = True
     states = [u.get_state().clone()]
     sign = detour_side(seed) if detour_sign is None else detour_sign
-    runner = ExpertRunner(env, detour=detour, detour_sign=sign)
+    if perturbation is not None:
+        perturbation = dataclasses.replace(perturbation, seed=seed)
+    runner = ExpertRunner(env, detour=detour, detour_sign=sign, perturbation=perturbation)
     runner.on_step = lambda r: states.append(u.get_state().clone())
     result = runner.run()
     if not result.success_once:
@@ -150,7 +153,9 @@ def record_episode(env, task: str, variation: int, seed: int, out_dir: Path, all
         w.add(S.TOPIC_EPISODE, {"format_version": S.FORMAT_VERSION, "task": task, "variation": variation, "seed": seed,
                                 "instruction": u.instruction, "control_freq": freq, "cameras": list(u.camera_names),
                                 "resolution": u.resolution,
-                                "detour": {"distance": detour, "sign": sign, **runner.detours} if detour else None}, 0)
+                                "detour": {"distance": detour, "sign": sign, **runner.detours} if detour else None,
+                                "perturbation": {**runner.perturbation.settings(), "moves": runner.perturbations}
+                                if runner.perturbation else None}, 0)
         w.add(S.TOPIC_INSTRUCTION, {"text": u.instruction, "encoder": encoder.name, "tokens": int(feats.shape[0]),
                                     "features": int(feats.shape[1]), "token_features": S.b64(feats.astype("<f4")),
                                     "mask": [bool(m) for m in mask]}, 0)
@@ -177,7 +182,7 @@ def record_episode(env, task: str, variation: int, seed: int, out_dir: Path, all
     return RecordOutcome(seed, variation, "recorded", str(final), seconds=time.perf_counter() - t0)
 
 
-def _record_shard(task, jobs, out_dir, all_frames, resolution, detour=0.0, detour_sign=None):
+def _record_shard(task, jobs, out_dir, all_frames, resolution, detour=0.0, detour_sign=None, perturbation=None):
     from harness.text import TextEncoder
 
     env, _ = registry.make_env(task, obs_mode="rgb+depth+segmentation", resolution=resolution)
@@ -185,7 +190,8 @@ def _record_shard(task, jobs, out_dir, all_frames, resolution, detour=0.0, detou
     outcomes = []
     try:
         for variation, seed in jobs:
-            outcomes.append(record_episode(env, task, variation, seed, Path(out_dir), all_frames, encoder, detour, detour_sign))
+            outcomes.append(record_episode(env, task, variation, seed, Path(out_dir), all_frames, encoder, detour, detour_sign,
+                                           perturbation))
             yield outcomes[-1]
     finally:
         env.close()
@@ -195,13 +201,26 @@ def _shard_worker(args):
     return [dataclasses.asdict(o) for o in _record_shard(*args)]
 
 
+def recorded_perturbation(path: Path) -> dict | None:
+    """The perturbation settings an episode file was recorded with (None: a plain demo)."""
+    from mcap.reader import make_reader
+
+    with open(path, "rb") as f:
+        for _, _, msg in make_reader(f).iter_messages(topics=[S.TOPIC_EPISODE]):
+            pert = json.loads(msg.data).get("perturbation")
+            return None if pert is None else {k: pert[k] for k in ("posture_std", "position_std", "rotation_std_deg")}
+    return None
+
+
 def record(task: str, episodes: int, out_dir: Path, seed_start: int | None = None, workers: int = 1,
            all_frames: bool = False, resolution: int | None = None, progress: bool = True,
-           detour: float = 0.0, detour_sign: int | None = None) -> list[RecordOutcome]:
+           detour: float = 0.0, detour_sign: int | None = None, perturbation=None) -> list[RecordOutcome]:
     """Record `episodes` successful-or-not expert attempts on consecutive seeds; failed
     attempts are reported, not written. Complete files already present are skipped.
     `detour` > 0 records two-mode demonstrations (ExpertRunner's detour; the side from
-    `detour_sign`, or drawn from each seed when None)."""
+    `detour_sign`, or drawn from each seed when None). `perturbation` (tasks.expert.Perturbation,
+    its seed ignored: each episode's draws are seeded by the episode's seed) records
+    DART-style perturbed demonstrations."""
     cls = registry.task_class(task)
     seed_start = registry.TRAIN_SEED_START if seed_start is None else seed_start
     resolution = resolution or rig.RESOLUTIONS["cpu"]
@@ -213,6 +232,10 @@ def record(task: str, episodes: int, out_dir: Path, seed_start: int | None = Non
         seed, variation = seed_start + ep, ep % len(cls.VARIATIONS)
         path = out_dir / episode_name(task, variation, seed)
         if path.exists() and is_complete(path):
+            wanted = perturbation.settings() if perturbation is not None and perturbation.active else None
+            if recorded_perturbation(path) != wanted:
+                raise ValueError(f"{path} was recorded with perturbation {recorded_perturbation(path)}, not {wanted}: "
+                                 "record these settings into another folder")
             outcomes.append(RecordOutcome(seed, variation, "skipped", str(path)))
         else:
             todo.append((variation, seed))
@@ -220,7 +243,7 @@ def record(task: str, episodes: int, out_dir: Path, seed_start: int | None = Non
 
     bar = tqdm(total=episodes, initial=len(outcomes), desc=f"record {task}", unit="ep", disable=not progress, file=sys.stderr)
     if workers <= 1 or len(todo) <= 1:
-        for o in _record_shard(task, todo, out_dir, all_frames, resolution, detour, detour_sign):
+        for o in _record_shard(task, todo, out_dir, all_frames, resolution, detour, detour_sign, perturbation):
             outcomes.append(o)
             bar.update(1)
     else:
@@ -228,7 +251,8 @@ def record(task: str, episodes: int, out_dir: Path, seed_start: int | None = Non
 
         shards = [todo[i::workers] for i in range(workers)]
         with mp.get_context("spawn").Pool(workers) as pool:
-            for shard in pool.imap_unordered(_shard_worker, [(task, s, str(out_dir), all_frames, resolution, detour, detour_sign) for s in shards if s]):
+            for shard in pool.imap_unordered(_shard_worker, [(task, s, str(out_dir), all_frames, resolution, detour, detour_sign, perturbation)
+                                                              for s in shards if s]):
                 for o in shard:
                     outcomes.append(RecordOutcome(**o))
                     bar.update(1)

@@ -27,10 +27,10 @@ def episode_keys(task: str, episodes: int, seed_start: int | None) -> list[Episo
 
 
 def make_policy(method: str, checkpoint: str | None, ghost_points=None):
-    if method == "expert":
+    if method in ("expert", "expert_keyposes"):
         if checkpoint:
-            raise ValueError("--method expert takes no --checkpoint (it is the scripted expert)")
-        return ExpertPolicy()
+            raise ValueError(f"--method {method} takes no --checkpoint (it is the scripted expert)")
+        return ExpertPolicy(keyposes_only=method == "expert_keyposes")
     if not checkpoint:
         raise ValueError(f"--method {method} needs --checkpoint DIR (train one with harness train)")
     p = RustPolicy(checkpoint, ghost_points)

@@ -74,8 +74,14 @@ class ExpertPolicy:
     method = "expert"
     checkpoint_hash = "expert"
 
-    def __init__(self, segment_length: int = SEGMENT_LENGTH):
+    def __init__(self, segment_length: int = SEGMENT_LENGTH, keyposes_only: bool = False):
+        """`keyposes_only`: return the keyposes without their segments, so the executor
+        reaches them as it reaches act3d_planner's (planner, straight line while holding):
+        the ceiling of keypose-only execution on a task (method label `expert_keyposes`)."""
         self.segment_length = segment_length
+        self.keyposes_only = keyposes_only
+        if keyposes_only:
+            self.method = self.checkpoint_hash = "expert_keyposes"
         self.macro = []
 
     def reset(self, env, key: EpisodeKey) -> None:
@@ -90,7 +96,7 @@ class ExpertPolicy:
         self.macro = []
         for a, b in zip(bounds[:-1], bounds[1:]):
             seg = resample_segment(commanded[a:b + 1], gripper[a:b + 1], self.segment_length)
-            self.macro.append(MacroAction(keypose=seg[-1].copy(), segment=seg))
+            self.macro.append(MacroAction(keypose=seg[-1].copy(), segment=None if self.keyposes_only else seg))
         self.expert_success = result.success_once
         # back to the episode's initial state (a pure function of the key)
         env.reset(seed=key.seed, options={"variation": key.variation})
@@ -100,7 +106,7 @@ class ExpertPolicy:
         if i >= len(self.macro):
             # the expert's plan is spent: hold still (the budget ends the episode)
             last = self.macro[-1].keypose if self.macro else observation["proprio"]
-            return MacroAction(keypose=last, segment=np.repeat(last[None], self.segment_length, axis=0))
+            return MacroAction(keypose=last, segment=None if self.keyposes_only else np.repeat(last[None], self.segment_length, axis=0))
         return self.macro[i]
 
 

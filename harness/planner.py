@@ -129,9 +129,10 @@ def _collides(planner, joint_path) -> bool:
 
 def _ranked_solutions(planner, root, pose_world, qpos):
     """IK solutions for a TCP pose in the world (many restarts, 2 mm tolerance: the
-    controller closes the rest), best first: the nearest to `qpos` among those with room to
-    move (a far one swings the wrist through turns that fling a held object); with no such
-    solution, the most room. Raises ExpertFailure('ik_failed')."""
+    controller closes the rest; the first restart from `qpos`), best first: the nearest to
+    `qpos` among those with room to move (a far one swings the wrist through turns that
+    fling a held object); with no such solution, the most room. Raises
+    ExpertFailure('ik_failed')."""
     import numpy as np
 
     from tasks.expert import ExpertFailure
@@ -168,15 +169,17 @@ def _tcp_poses(planner, root, qpos, positions, goal_world):
     return poses
 
 
-def plan_to_pose(planner, task, qpos, goal_world, dt: float, ignore=()):
+def plan_to_pose(planner, task, qpos, goal_world, dt: float, ignore=(), posture=None):
     """A collision-aware joint path from `qpos` to the TCP pose `goal_world`, returned as
-    TCP poses in the world (one per control step). Raises ExpertFailure('planner_failed')."""
+    TCP poses in the world (one per control step). The goal configuration is the IK
+    solution nearest to `posture` (default `qpos`; a perturbed posture gives the same hand
+    pose in another arm configuration). Raises ExpertFailure('planner_failed')."""
     import numpy as np
 
     from tasks.expert import ExpertFailure
 
     root = _prepare(planner, task, ignore)
-    solutions = _ranked_solutions(planner, root, goal_world, qpos)
+    solutions = _ranked_solutions(planner, root, goal_world, qpos if posture is None else posture)
     # the straight joint-space line to the best solution when that is collision-free, else
     # RRTConnect in joint space, else a screw motion
     with stdout_to_stderr():

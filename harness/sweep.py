@@ -21,6 +21,8 @@ The spec is TOML:
     out = "runs/sweep/smoke"         # demos/, checkpoints/, results.sqlite, sweep.log
     workers = 2
     steps = { act3d_planner = 20 }   # optional: training steps per method
+    demo_perturbation = { posture_std = 0.3, position_std = 0.02, rotation_std_deg = 5.0 }
+                                     # optional: DART-style demos (tasks.expert.Perturbation)
 
 An ablation spec (it has a `factor`) varies one setting of one method on some tasks of a
 benchmark spec (`base`), reusing that benchmark's demos and trained checkpoints:
@@ -100,6 +102,8 @@ class Spec:
     macro_budget: int | None = None
     # camera perturbation only where the paper measures it (Table 4: group A)
     perturb_groups: list = dataclasses.field(default_factory=lambda: ["A", "B"])
+    # DART-style noise in the recorded demos: tasks.expert.Perturbation's settings ({}: plain demos)
+    demo_perturbation: dict = dataclasses.field(default_factory=dict)
 
     @staticmethod
     def load(path: str | Path) -> "Spec":
@@ -119,6 +123,12 @@ class Spec:
                 raise ValueError(f"{path}: unknown camera setting {c!r}; use {', '.join(CAMERAS)}")
         if spec.episodes <= 0 or spec.demos < 0 or spec.workers <= 0:
             raise ValueError(f"{path}: episodes and workers must be positive, demos >= 0")
+        from tasks.expert import Perturbation
+
+        try:
+            Perturbation(**spec.demo_perturbation)
+        except (TypeError, ValueError) as e:
+            raise ValueError(f"{path}: demo_perturbation: {e}; keys: posture_std, position_std, rotation_std_deg") from None
         return spec
 
 
@@ -148,7 +158,8 @@ def plan(spec: Spec) -> list[Job]:
     for task in spec.tasks:
         demos = str(out / "demos" / task)
         if learned:
-            jobs.append(Job("demos", f"demos {task}", {"task": task, "episodes": spec.demos, "out": demos}, []))
+            jobs.append(Job("demos", f"demos {task}", {"task": task, "episodes": spec.demos, "out": demos,
+                                                       "perturbation": spec.demo_perturbation}, []))
         for seed in spec.train_seeds:
             for method in learned:
                 after = [f"demos {task}"]
@@ -415,7 +426,11 @@ def run_job(job: Job) -> dict:
     if job.kind == "demos":
         from harness import demos
 
-        outcomes = demos.record(a["task"], a["episodes"], Path(a["out"]), progress=False)
+        from tasks.expert import Perturbation
+
+        pert = Perturbation(**a.get("perturbation", {}))
+        outcomes = demos.record(a["task"], a["episodes"], Path(a["out"]), progress=False,
+                                perturbation=pert if pert.active else None)
         failed = [o for o in outcomes if o.status == "failed"]
         recorded = len(list(Path(a["out"]).glob("*.mcap")))
         if recorded == 0:

@@ -33,6 +33,48 @@ REACH_TOLERANCE = 0.005  # m: after a move, hold (up to MAX_CATCH_UP steps) unti
 MAX_CATCH_UP = 20
 GRIP_STEPS = 10  # control steps to open or close the gripper
 DETOUR_MIN_MOVE = 0.15  # m: shorter free moves are never detoured (ExpertRunner's `detour`)
+PERTURBATION_STREAM = 11  # random stream of a perturbed demonstration (apart from the task's own draws)
+
+
+@dataclasses.dataclass(frozen=True)
+class Perturbation:
+    """Noise injected into the expert's free moves (DART-style), so that demonstrations
+    show the network states that closed loop meets and the expert's way back from them.
+
+    - `posture_std` (rad): each planned move's inverse kinematics starts from the current
+      arm joints plus Gaussian noise of this size, and its solutions are ranked by nearness
+      to that perturbed posture: the same hand pose reached with another elbow and wrist
+      configuration (a learned policy's plans reach its keyposes in postures that differ
+      from the demo's by up to ~18 degrees a joint, results/policy/closed_loop).
+    - `position_std` (m), `rotation_std_deg`: each planned move's goal pose is displaced
+      by Gaussian noise of this size (position per axis; rotation about a random axis). The
+      expert's next segments aim at absolute poses (the handle, the button), so the demo
+      shows the correction from a displaced keypose.
+
+    The draws come from a generator seeded by (`seed`, PERTURBATION_STREAM): a perturbed
+    demonstration is a pure function of its episode seed and these settings."""
+
+    posture_std: float = 0.0
+    position_std: float = 0.0
+    rotation_std_deg: float = 0.0
+    seed: int = 0
+
+    def __post_init__(self):
+        for name in ("posture_std", "position_std", "rotation_std_deg"):
+            v = getattr(self, name)
+            if not (np.isfinite(v) and v >= 0):
+                raise ValueError(f"perturbation {name}={v}: expected a finite value >= 0")
+        if self.posture_std > 1.0 or self.position_std > 0.1 or self.rotation_std_deg > 45:
+            raise ValueError(f"perturbation {self}: beyond the ranges closed loop produces "
+                             "(posture_std <= 1 rad, position_std <= 0.1 m, rotation_std_deg <= 45)")
+
+    @property
+    def active(self) -> bool:
+        return self.posture_std > 0 or self.position_std > 0 or self.rotation_std_deg > 0
+
+    def settings(self) -> dict:
+        return {"posture_std": self.posture_std, "position_std": self.position_std,
+                "rotation_std_deg": self.rotation_std_deg}
 
 
 def detour_axis(move: np.ndarray) -> np.ndarray:
@@ -176,14 +218,19 @@ class ExpertResult:
 class ExpertRunner:
     """Executes a task's expert in its environment and records what happened."""
 
-    def __init__(self, env, max_control_steps: int | None = None, detour: float = 0.0, detour_sign: int = 1):
+    def __init__(self, env, max_control_steps: int | None = None, detour: float = 0.0, detour_sign: int = 1,
+                 perturbation: Perturbation | None = None):
         """`detour` (m): free moves longer than DETOUR_MIN_MOVE pass, without stopping, through
         a via point that far from their midpoint, perpendicular to the move in its vertical
         plane: over the straight line for `detour_sign` +1, under it for -1. Demonstrations
-        with two path modes between the same keyposes. 0 (the default): the planner's path."""
+        with two path modes between the same keyposes. 0 (the default): the planner's path.
+        `perturbation`: DART-style noise on the free moves (Perturbation); None: none."""
         self.env = env
         self.detour, self.detour_sign = float(detour), int(np.sign(detour_sign) or 1)
         self.detours = {"taken": 0, "blocked": 0}
+        self.perturbation = perturbation if perturbation is not None and perturbation.active else None
+        self.perturbations: list[dict] = []  # per planned move: what was drawn
+        self._rng = np.random.default_rng([perturbation.seed, PERTURBATION_STREAM]) if self.perturbation else None
         self.task = env.unwrapped
         self.dt = 1.0 / self.task.control_freq
         self.max_steps = max_control_steps or self.task.CONTROL_STEP_BUDGET
@@ -238,6 +285,7 @@ class ExpertRunner:
 
         qpos = control.qpos(self.env)
         planner = self.planner()
+        goal, posture = self.perturbed(goal, qpos, len(planner.move_group_joint_indices))
         vel, acc = np.array(planner.joint_vel_limits), np.array(planner.joint_acc_limits)
         planner.joint_vel_limits, planner.joint_acc_limits = vel * speed_scale, acc * speed_scale
         try:
@@ -249,9 +297,26 @@ class ExpertRunner:
                     return poses
                 except ExpertFailure:
                     self.detours["blocked"] += 1  # this move keeps the planner's path
-            return plan_to_pose(planner, self.task, qpos, goal, self.dt, ignore=ignore)
+            return plan_to_pose(planner, self.task, qpos, goal, self.dt, ignore=ignore, posture=posture)
         finally:
             planner.joint_vel_limits, planner.joint_acc_limits = vel, acc
+
+    def perturbed(self, goal: np.ndarray, qpos: np.ndarray, arm: int) -> tuple[np.ndarray, np.ndarray | None]:
+        """A planned move's goal and the posture its IK starts from, with the perturbation's
+        noise drawn (the goal unchanged and no posture without one)."""
+        if self.perturbation is None:
+            return goal, None
+        pert, rng = self.perturbation, self._rng
+        posture = np.array(qpos, dtype=np.float64)
+        posture[:arm] += rng.normal(0.0, pert.posture_std, arm)
+        shift = rng.normal(0.0, pert.position_std, 3)
+        axis = rng.normal(size=3)
+        angle = np.deg2rad(rng.normal(0.0, pert.rotation_std_deg))
+        turn = Rotation.from_rotvec(axis / np.linalg.norm(axis) * angle)
+        goal = with_rotation(np.asarray(goal[:3]) + shift, turn * rot(goal))
+        self.perturbations.append({"position_m": float(np.linalg.norm(shift)), "rotation_deg": float(abs(np.rad2deg(angle))),
+                                   "posture_rad": float(np.max(np.abs(posture[:arm] - qpos[:arm])))})
+        return goal, posture
 
     def detour_via(self, goal: np.ndarray) -> np.ndarray | None:
         """The via pose of a detoured free move from the commanded pose to `goal`, or None."""

@@ -105,3 +105,29 @@ def test_ablation_spec_errors_name_the_problem(tmp_path):
                                       f'factor = "ghost.inference_points"\nvalues = [[1, 1, 1]]\ndefault = [1, 1, 1]\nepisodes = 1\nout = "x"\n')
     with pytest.raises(ValueError, match="not in the base spec"):
         sweep.load(spec)
+
+
+def test_spec_demo_perturbation_is_checked_and_reaches_the_demo_jobs(tmp_path):
+    good = _write(tmp_path, "g.toml", BASE.format(out=tmp_path / "g") +
+                  "demo_perturbation = { posture_std = 0.3, position_std = 0.02, rotation_std_deg = 5.0 }\n")
+    jobs = [j for j in sweep.plan(sweep.load(good)) if j.kind == "demos"]
+    assert jobs and all(j.args["perturbation"]["posture_std"] == 0.3 for j in jobs)
+    for body, message in {"{ posture_std = -1.0 }": "posture_std", "{ wobble = 1.0 }": "wobble"}.items():
+        bad = _write(tmp_path, "b.toml", BASE.format(out=tmp_path / "b") + f"demo_perturbation = {body}\n")
+        with pytest.raises(ValueError, match=message):
+            sweep.load(bad)
+
+
+def test_demos_recorded_with_other_perturbation_settings_are_refused(tmp_path):
+    """A demo folder is one dataset: recording perturbed demos into a folder of plain ones
+    (which a rerun would skip as complete) is refused, naming the file, before any work."""
+    from harness import demos
+    from tasks.expert import Perturbation
+
+    r = _harness("demos", "record", "--task", "close_door", "--episodes", "1", "--out", str(tmp_path), "--resolution", "32", "--json")
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert demos.recorded_perturbation(next(tmp_path.glob("*.mcap"))) is None
+    with pytest.raises(ValueError, match="recorded with perturbation None"):
+        demos.record("close_door", 1, tmp_path, perturbation=Perturbation(posture_std=0.2), progress=False)
+    r = _harness("demos", "record", "--task", "close_door", "--episodes", "1", "--out", str(tmp_path), "--posture-noise", "0.2")
+    assert r.returncode == 2 and "another folder" in r.stderr, r.stderr[-2000:]

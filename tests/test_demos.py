@@ -120,12 +120,12 @@ def test_all_frames_records_every_control_step(tmp_path):
     assert ep["key"]["resolution"] == 32
 
 
-def _expert_path(env, seed, detour, sign):
+def _expert_path(env, seed, detour, sign, perturbation=None):
     from tasks.expert import ExpertRunner
     from harness.keyframes import extract_keyframes
 
     env.reset(seed=seed, options={"variation": 0})
-    runner = ExpertRunner(env, detour=detour, detour_sign=sign)
+    runner = ExpertRunner(env, detour=detour, detour_sign=sign, perturbation=perturbation)
     result = runner.run()
     tr = result.trajectory
     keyframes = [k.index for k in extract_keyframes(tr["qvel"][:, :7], tr["gripper_target"])]
@@ -154,6 +154,38 @@ def test_detour_gives_two_path_modes_between_the_same_keyposes(envs):
         assert 0.05 < np.linalg.norm(mids[sign]) < 0.12, np.linalg.norm(mids[sign])
     assert mids[1][2] > 0 > mids[-1][2]  # over, then under
     assert np.linalg.norm(mids[1] - mids[-1]) > 0.12
+
+
+def test_perturbed_expert_reaches_its_keyposes_in_other_postures_and_still_succeeds(envs):
+    """DART-style perturbation (`--posture-noise`, `--pose-noise`): the free move ends at a
+    displaced pose in another arm posture, the expert corrects from there and succeeds, and
+    the draws are a pure function of the seed (the same settings and seed: the same demo)."""
+    from tasks.expert import Perturbation
+
+    env = envs("open_fridge")
+    plain, _, path0, keys0 = _expert_path(env, 3, 0.0, 1)
+    pert = Perturbation(posture_std=0.3, position_std=0.02, rotation_std_deg=5.0, seed=3)
+    result, runner, path, keys = _expert_path(env, 3, 0.0, 1, pert)
+    assert plain.success_once and result.success_once, result.detail
+    assert len(runner.perturbations) == 1  # open_fridge's one free move
+    drawn = runner.perturbations[0]
+    shift = np.linalg.norm(path[keys[0]] - path0[keys0[0]])
+    assert shift > 0.003 and abs(shift - drawn["position_m"]) < 0.005, (shift, drawn)
+    q0 = plain.trajectory["qpos"][keys0[0], :7]
+    q1 = result.trajectory["qpos"][keys[0], :7]
+    assert np.max(np.abs(q1 - q0)) > np.deg2rad(3)  # another arm posture
+    # the grasp (the next keyframe) is where the plain expert grasps: the correction
+    assert np.linalg.norm(path[keys[1]] - path0[keys0[1]]) < 0.01
+    again, runner2, path2, _ = _expert_path(env, 3, 0.0, 1, pert)
+    assert runner2.perturbations == runner.perturbations and np.allclose(path2, path, atol=1e-6)
+
+
+@pytest.mark.parametrize("settings", [{"posture_std": -0.1}, {"position_std": float("nan")}, {"rotation_std_deg": 90.0}])
+def test_perturbation_refuses_bad_settings(settings):
+    from tasks.expert import Perturbation
+
+    with pytest.raises(ValueError, match="perturbation"):
+        Perturbation(**settings)
 
 
 def test_detour_side_is_a_pure_function_of_the_seed():

@@ -60,6 +60,18 @@ def test_expert_policy_solves_through_the_executor_and_reruns_count_nothing_twic
     assert r.returncode == 2 and "needs --checkpoint" in r.stderr
 
 
+def test_expert_keyposes_reach_the_task_through_the_planner_path(env):
+    """The ceiling of act3d_planner's execution: the expert's keyposes alone (no segments),
+    reached by the planner and straight lines while holding, still solve the task, under
+    their own method label."""
+    pol = ExpertPolicy(keyposes_only=True)
+    assert pol.method == pol.checkpoint_hash == "expert_keyposes"
+    res = Executor(env, pol).run(key(0))
+    assert all(a.segment is None for a in pol.macro) and len(pol.macro) >= 3
+    assert res.success_once, (res.failure_reason, res.failure_detail)
+    assert res.planner_s > 0  # the free moves went through the planner
+
+
 class Raising:
     method, checkpoint_hash = "test", "x"
 

@@ -1,0 +1,132 @@
+"""Closed-loop success against training steps, for one task, method and demo set (issue 16).
+
+Trains one checkpoint folder step by step (`harness train` resumes it and only
+`training.steps` changes, the learning rate is constant), keeps a copy of the checkpoint at
+every requested step count, and evaluates each copy in closed loop on the given seed ranges
+(`harness eval`, rows in one results store, so a rerun skips what is done: the whole curve is
+resumable). Writes OUT/curve.csv (one row per step count and split) and OUT/curve.png.
+
+Splits name seed ranges: `train` (the demos' own seeds: "does it solve the scenes it learned
+from?"), `valid` (registry.VALID_SEED_START: the checkpoint rule reads only these), `test`
+(registry.TEST_SEED_START: reported, never used to choose). The checkpoint rule: the step
+count with the most validation successes, the earliest on ties (`best` in the CSV).
+
+    python scripts/learning_curve.py --task open_fridge --method act3d_planner \\
+        --demos demos/open_fridge_p20 --steps 1000 2000 3000 --out runs/curves/p20 \\
+        --split train:0:10 --split valid:500000:10
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+HARNESS = [sys.executable, "-m", "harness.cli"]
+
+
+def run_json(args: list[str], log: Path) -> dict:
+    """One harness command with --json; its stderr appended to `log`; its JSON reply."""
+    with open(log, "a") as err:
+        err.write(f"\n$ harness {' '.join(args)}\n")
+        err.flush()
+        r = subprocess.run(HARNESS + args + ["--json"], stdout=subprocess.PIPE, stderr=err, text=True)
+    if r.returncode != 0:
+        raise SystemExit(f"harness {' '.join(args)} failed (exit {r.returncode}); see {log}")
+    return json.loads(r.stdout.strip().splitlines()[-1])
+
+
+def parse_split(text: str) -> tuple[str, int, int]:
+    try:
+        name, start, n = text.split(":")
+        return name, int(start), int(n)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--split {text!r}: expected NAME:SEED_START:EPISODES, e.g. valid:500000:10")
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--task", required=True)
+    p.add_argument("--method", required=True)
+    p.add_argument("--preset", default="cpu")
+    p.add_argument("--demos", nargs="+", required=True)
+    p.add_argument("--steps", type=int, nargs="+", required=True, help="step counts to evaluate, increasing")
+    p.add_argument("--out", required=True)
+    p.add_argument("--split", type=parse_split, action="append", required=True, help="NAME:SEED_START:EPISODES")
+    p.add_argument("--workers", type=int, default=2)
+    p.add_argument("--init-from", default=None, help="keypose checkpoint the training starts from (harness train --init-from)")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="config override (harness train --set)")
+    args = p.parse_args(argv)
+    steps = sorted(set(args.steps))
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    log, store, folder = out / "log.txt", out / "results.sqlite", out / "train"
+    train_s = {}
+    rows = []
+    for n in steps:
+        snap = out / f"step_{n}"
+        if not (snap / "config.json").exists():
+            t = time.perf_counter()
+            cmd = ["train", "--task", args.task, "--method", args.method, "--preset", args.preset, "--out", str(folder),
+                   "--steps", str(n), "--demos", *args.demos]
+            if args.init_from:
+                cmd += ["--init-from", args.init_from]
+            for s in args.set:
+                cmd += ["--set", s]
+            run_json(cmd, log)
+            train_s[n] = time.perf_counter() - t
+            tmp = snap.with_name(snap.name + ".partial")
+            shutil.rmtree(tmp, ignore_errors=True)
+            shutil.copytree(folder, tmp)
+            tmp.rename(snap)
+        for name, start, episodes in args.split:
+            s = run_json(["eval", "--task", args.task, "--method", args.method, "--checkpoint", str(snap),
+                          "--episodes", str(episodes), "--seed-start", str(start), "--results", str(store),
+                          "--workers", str(args.workers)], log)
+            rows.append({"steps": n, "split": name, "seed_start": start, "episodes": s["episodes"], "successes": s["successes"],
+                         "success_rate": s["success_rate"], "wilson_lo": s["wilson_95"][0], "wilson_hi": s["wilson_95"][1],
+                         "failures": json.dumps(s["failures"]), "checkpoint_hash": s["checkpoint_hash"],
+                         "train_seconds_this_call": round(train_s.get(n, 0.0), 1)})
+            print(f"{args.method} {n} steps, {name}: {s['successes']}/{s['episodes']} {s['failures']}", flush=True)
+    valid = [r for r in rows if r["split"] == "valid"]
+    best = max(valid, key=lambda r: (r["successes"], -r["steps"]))["steps"] if valid else None
+    for r in rows:
+        r["best"] = int(r["steps"] == best)
+    with open(out / "curve.csv", "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+    plot(rows, out / "curve.png", f"{args.task} {args.method} ({', '.join(args.demos)})")
+    print(f"checkpoint rule (most validation successes, earliest on ties): {best} steps; {out / 'curve.csv'}")
+    return 0
+
+
+def plot(rows: list[dict], path: Path, title: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for split in dict.fromkeys(r["split"] for r in rows):
+        rs = [r for r in rows if r["split"] == split]
+        x = [r["steps"] for r in rs]
+        y = [r["success_rate"] for r in rs]
+        err = [[y_ - r["wilson_lo"] for y_, r in zip(y, rs)], [r["wilson_hi"] - y_ for y_, r in zip(y, rs)]]
+        ax.errorbar(x, y, yerr=err, marker="o", capsize=3, label=f"{split} seeds (n={rs[0]['episodes']})")
+    ax.set_xlabel("training steps")
+    ax.set_ylabel("closed-loop success (Wilson 95%)")
+    ax.set_ylim(-0.05, 1.05)
+    ax.set_title(title, fontsize=8)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
