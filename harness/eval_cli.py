@@ -207,7 +207,7 @@ def main(args) -> int:
         return 2
     try:
         policy = make_policy(args.method, args.checkpoint)
-    except (ValueError, FileNotFoundError) as e:
+    except (ValueError, OSError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     ckpt_hash = policy.checkpoint_hash

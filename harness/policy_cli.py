@@ -110,7 +110,11 @@ def train(args) -> int:
     try:
         summary = cp.train(cfg, [str(f) for f in folders], str(out), progress=progress, resume=not args.no_resume,
                            commit=git_commit(), init_from=args.init_from)
-    except (ValueError, FileNotFoundError) as e:
+    except cp.TrainingDiverged as e:
+        bar.close()
+        print(f"error: {e}", file=sys.stderr)
+        return 3
+    except (ValueError, OSError) as e:
         bar.close()
         print(f"error: {e}", file=sys.stderr)
         return 2
@@ -161,7 +165,7 @@ def eval_keyposes(args) -> int:
     """Open-loop errors on demo samples: keyposes, and segments for methods that have them."""
     try:
         s, raw = open_loop_summary(args.checkpoint, args.demos, ghost_points=args.ghost_points)
-    except (ValueError, FileNotFoundError) as e:
+    except (ValueError, OSError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     s.update({"checkpoint": args.checkpoint, "method": raw["method"], "demos": args.demos})

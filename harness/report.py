@@ -419,7 +419,7 @@ def build(results_path: str, out_dir: str, title: str, label: str | None = None,
 def main(args) -> int:
     try:
         summary = build(args.results, args.out, args.title, args.label, args.demos, args.command_line, args.wall)
-    except (ValueError, FileNotFoundError) as e:
+    except (ValueError, OSError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     print(json.dumps(summary) if args.json else f"wrote {summary['out']} ({summary['rows']} episodes)")

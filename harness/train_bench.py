@@ -130,7 +130,7 @@ def main(args) -> int:
         return 2
     try:
         r = cp.bench_train(cfg, demos, steps=args.steps, warmup=args.warmup, split_steps=args.split_steps, threads=args.threads)
-    except (ValueError, FileNotFoundError, RuntimeError) as e:
+    except (ValueError, OSError, RuntimeError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     result = {

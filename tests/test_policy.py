@@ -81,13 +81,13 @@ def test_resume_refuses_other_data_or_config(demo_dir, trained, tmp_path):
     other.mkdir()
     first = sorted(Path(demo_dir).glob("*.mcap"))[0]
     (other / first.name).write_bytes(first.read_bytes())
-    with pytest.raises(FileNotFoundError, match="other demos"):
+    with pytest.raises(ValueError, match="other demos"):
         cp.train(smoke(60, log_every=10, checkpoint_every=30), [str(other)], str(out))
     cfg = smoke(60, log_every=10, checkpoint_every=30)
     cfg["embedding_dim"] = 48
-    with pytest.raises(FileNotFoundError, match="another config"):
+    with pytest.raises(ValueError, match="another config"):
         cp.train(cfg, [str(demo_dir)], str(out))
-    with pytest.raises(FileNotFoundError, match="already holds"):
+    with pytest.raises(ValueError, match="already holds"):
         cp.train(smoke(60, log_every=10, checkpoint_every=30), [str(demo_dir)], str(out), resume=False)
 
 

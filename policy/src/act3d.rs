@@ -39,6 +39,27 @@ impl Workspace {
         Some(Workspace { min: min.map(|v| v - Self::MARGIN), max: max.map(|v| v + Self::MARGIN) })
     }
 
+    /// Bounds a network can be built for: finite, min below max by at least 1 mm per axis
+    /// and at most `MAX_EXTENT` m.
+    pub fn validate(&self) -> Result<(), String> {
+        let ok = (0..3).all(|a| {
+            let extent = self.max[a] - self.min[a];
+            self.min[a].is_finite() && self.max[a].is_finite() && (1e-3..=Self::MAX_EXTENT).contains(&extent)
+        });
+        if ok {
+            Ok(())
+        } else {
+            Err(format!(
+                "min {:?} / max {:?}: each axis needs finite bounds with min below max by 1 mm to {} m",
+                self.min,
+                self.max,
+                Self::MAX_EXTENT
+            ))
+        }
+    }
+
+    pub const MAX_EXTENT: f64 = 100.0;
+
     pub fn contains(&self, p: [f64; 3]) -> bool {
         (0..3).all(|a| p[a] >= self.min[a] && p[a] <= self.max[a])
     }

@@ -103,25 +103,54 @@ pub fn finish_journal(dir: &Path) -> Result<(), PolicyError> {
     Ok(())
 }
 
-/// Read `config.json` of a checkpoint folder and check the weights file against it.
-pub fn load_meta(dir: &Path) -> Result<CheckpointMeta, PolicyError> {
-    if !dir.is_dir() {
-        return Err(PolicyError::Checkpoint(format!("{}: no such checkpoint folder (train one with `harness train`)", dir.display())));
+/// Whether a journal left by an interrupted write can be completed with certainty: its
+/// `config.next.json` parses and names the CRC of the weights it would install (the
+/// `.next` file, or the one already renamed into place).
+fn journal_is_certain(dir: &Path) -> bool {
+    let Ok(text) = std::fs::read_to_string(dir.join(NEXT[2].0)) else { return false };
+    let Ok(meta) = serde_json::from_str::<CheckpointMeta>(&text) else { return false };
+    let weights = if dir.join(NEXT[0].0).exists() { dir.join(NEXT[0].0) } else { dir.join(WEIGHTS) };
+    crc32_file(&weights).is_ok_and(|crc| crc == meta.weights_crc32)
+}
+
+/// Before reading a checkpoint: complete an interrupted write only when that is certain
+/// (`journal_is_certain`), saying so in a line on stderr; otherwise touch nothing.
+fn recover_for_reading(dir: &Path) -> Result<(), PolicyError> {
+    let pending = NEXT.iter().any(|(from, _)| dir.join(from).exists());
+    if !pending || !dir.join(NEXT[2].0).exists() || !journal_is_certain(dir) {
+        return Ok(()); // an incomplete journal is left for the writer (training discards it)
     }
     finish_journal(dir)?;
+    eprintln!("{}: completed a checkpoint write that was interrupted (its config and weights agree)", dir.display());
+    Ok(())
+}
+
+/// Read `config.json` of a checkpoint folder and check the weights file against it.
+/// Never modifies the folder, except to complete an interrupted write whose files agree.
+pub fn load_meta(dir: &Path) -> Result<CheckpointMeta, PolicyError> {
+    if !dir.is_dir() {
+        return Err(PolicyError::MissingCheckpoint(format!("{}: no such checkpoint folder (train one with `harness train`)", dir.display())));
+    }
+    recover_for_reading(dir)?;
     let path = dir.join(META);
-    let text = std::fs::read_to_string(&path).map_err(|e| {
-        PolicyError::Checkpoint(format!("{}: cannot read ({e}); a checkpoint folder holds {META} and {WEIGHTS}", path.display()))
-    })?;
+    if !path.exists() {
+        return Err(PolicyError::MissingCheckpoint(format!(
+            "{}: missing; a checkpoint folder holds {META} and {WEIGHTS} (train one with `harness train`)",
+            path.display()
+        )));
+    }
+    let text = std::fs::read_to_string(&path)
+        .map_err(|e| PolicyError::Checkpoint(format!("{}: cannot read ({e}); a checkpoint folder holds {META} and {WEIGHTS}", path.display())))?;
     let meta: CheckpointMeta =
         serde_json::from_str(&text).map_err(|e| PolicyError::Checkpoint(format!("{}: not a checkpoint config ({e})", path.display())))?;
     if meta.format != FORMAT {
         return Err(PolicyError::Checkpoint(format!("{}: format {} (this build reads {FORMAT})", path.display(), meta.format)));
     }
     meta.config.validate().map_err(|e| PolicyError::Checkpoint(format!("{}: {e}", path.display())))?;
+    meta.workspace.validate().map_err(|e| PolicyError::Checkpoint(format!("{}: workspace {e}", path.display())))?;
     let weights = dir.join(WEIGHTS);
     if !weights.exists() {
-        return Err(PolicyError::Checkpoint(format!("{}: missing; the checkpoint is incomplete", weights.display())));
+        return Err(PolicyError::MissingCheckpoint(format!("{}: missing; the checkpoint is incomplete", weights.display())));
     }
     let crc = crc32_file(&weights)?;
     if crc != meta.weights_crc32 {

@@ -10,6 +10,20 @@ use crate::diffusion::{BetaSchedule, PredictionType};
 pub const METHODS: [&str; 4] = ["chained_diffuser", "act3d_planner", "act3d_regression", "openloop_diffusion"];
 pub const PRESETS: [&str; 3] = ["smoke", "cpu", "paper"];
 
+/// Upper bounds of the sizes a config (or a caller) can set: far above every preset (the
+/// paper's is 10 000 ghost points, 256 pixels, 100 denoising steps), low enough that no
+/// allocation they imply can abort the process.
+pub mod limits {
+    pub const GHOST_POINTS: i64 = 200_000;
+    pub const IMAGE_SIZE: i64 = 1024;
+    pub const WIDTH: i64 = 4096;
+    pub const LAYERS: i64 = 64;
+    pub const TOKENS: i64 = 65_536;
+    pub const BATCH: i64 = 4096;
+    pub const SEGMENT_LENGTH: i64 = 10_000;
+    pub const DENOISING_STEPS: i64 = 10_000;
+}
+
 #[derive(Debug, thiserror::Error)]
 #[error("policy config: {0}")]
 pub struct ConfigError(pub String);
@@ -309,7 +323,19 @@ impl Config {
 
     /// Parse JSON and validate.
     pub fn from_json(text: &str) -> Result<Config, ConfigError> {
-        let cfg: Config = serde_json::from_str(text).map_err(|e| ConfigError(format!("cannot parse ({e})")))?;
+        // serde_path_to_error names the key of a value of the wrong type (e.g.
+        // "training.learning_rate: invalid type: string ...") instead of a JSON column
+        let cfg: Config = serde_path_to_error::deserialize(&mut serde_json::Deserializer::from_str(text)).map_err(|e| {
+            let path = e.path().to_string();
+            let inner = e.into_inner();
+            if path == "." || inner.is_syntax() || inner.is_eof() {
+                ConfigError(format!("cannot parse ({inner})"))
+            } else {
+                let what = inner.to_string();
+                let what = what.split(" at line ").next().unwrap_or(&what).to_string();
+                ConfigError(format!("{path}: {what}"))
+            }
+        })?;
         cfg.validate()?;
         Ok(cfg)
     }
@@ -328,13 +354,48 @@ impl Config {
         self.method != "act3d_planner"
     }
 
+    /// Every size a user sets, with its upper bound.
+    fn sizes(&self) -> Vec<(String, i64, i64)> {
+        let g = &self.ghost;
+        let mut v = vec![
+            ("image_size".to_string(), self.image_size, limits::IMAGE_SIZE),
+            ("embedding_dim".into(), self.embedding_dim, limits::WIDTH),
+            ("num_heads".into(), self.num_heads, limits::WIDTH),
+            ("num_layers".into(), self.num_layers, limits::LAYERS),
+            ("instruction_tokens".into(), self.instruction_tokens, limits::TOKENS),
+            ("instruction_dim".into(), self.instruction_dim, limits::WIDTH),
+            ("ghost.fine_tokens".into(), g.fine_tokens, limits::TOKENS),
+            ("training.batch_size".into(), self.training.batch_size, limits::BATCH),
+        ];
+        for (i, c) in self.backbone.channels.iter().enumerate() {
+            v.push((format!("backbone.channels[{i}]"), *c, limits::WIDTH));
+        }
+        for i in 0..3 {
+            v.push((format!("ghost.train_points[{i}]"), g.train_points[i], limits::GHOST_POINTS));
+            v.push((format!("ghost.inference_points[{i}]"), g.inference_points[i], limits::GHOST_POINTS));
+        }
+        if let Some(d) = &self.diffuser {
+            v.push(("diffuser.embedding_dim".into(), d.embedding_dim, limits::WIDTH));
+            v.push(("diffuser.num_layers".into(), d.num_layers, limits::LAYERS));
+            v.push(("diffuser.segment_length".into(), d.segment_length, limits::SEGMENT_LENGTH));
+            v.push(("diffuser.denoising_steps".into(), d.denoising_steps, limits::DENOISING_STEPS));
+        }
+        v
+    }
+
     pub fn head_dim(&self) -> i64 {
         self.embedding_dim / self.num_heads
     }
 
-    /// Every rule a config must satisfy, with what to change.
+    /// Every rule a config must satisfy, with what to change. Every size has an upper
+    /// bound (`LIMITS`), so that no setting can ask for an allocation that aborts.
     pub fn validate(&self) -> Result<(), ConfigError> {
         let err = |m: String| Err(ConfigError(m));
+        for (name, value, max) in self.sizes() {
+            if value > max {
+                return err(format!("{name}: {value} is above the limit {max} of this build"));
+            }
+        }
         if !METHODS.contains(&self.method.as_str()) {
             return err(format!("unknown method '{}'; methods: {}", self.method, METHODS.join(", ")));
         }

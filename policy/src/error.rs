@@ -11,15 +11,23 @@ pub enum PolicyError {
     /// A bad observation or argument: names the input and the problem.
     #[error("{0}")]
     Input(String),
+    /// A checkpoint folder or one of its files is not there.
+    #[error("checkpoint: {0}")]
+    MissingCheckpoint(String),
+    /// A checkpoint that is there but does not fit: another config or method, other demos,
+    /// damaged or mismatched files.
     #[error("checkpoint: {0}")]
     Checkpoint(String),
     #[error("{path}: {what}")]
     Io { path: String, what: String },
     #[error("libtorch: {0}")]
     Torch(#[from] tch::TchError),
-    /// Training stopped: the loss went non-finite, or the progress callback asked to stop.
+    /// Training stopped on request (the progress callback or a signal), a checkpoint saved.
     #[error("training stopped: {0}")]
-    Stopped(String),
+    Interrupted(String),
+    /// Training diverged: the loss went non-finite.
+    #[error("training diverged: {0}")]
+    Diverged(String),
 }
 
 impl PolicyError {

@@ -14,6 +14,9 @@ use crate::dataset::Sample;
 use crate::error::PolicyError;
 use crate::rng::Rng;
 
+/// The farthest depth (m) and TCP coordinate an observation may hold: far beyond any scene.
+pub const MAX_DEPTH_M: f32 = 100.0;
+
 /// One observation, row-major buffers (ARCHITECTURE.md, "The Rust/Python boundary").
 #[derive(Debug, Clone)]
 pub struct Observation {
@@ -56,12 +59,26 @@ impl Observation {
         if !self.depth.iter().any(|v| *v > 0.0) {
             return bad("depth: no pixel has a depth return; the scene cannot be lifted to 3D".into());
         }
-        crate::geometry::check_finite("intrinsics", &self.intrinsics).map_err(|e| PolicyError::Input(e.to_string()))?;
-        crate::geometry::check_finite("camera_to_world", &self.camera_to_world).map_err(|e| PolicyError::Input(e.to_string()))?;
+        if let Some(i) = self.depth.iter().position(|v| *v > MAX_DEPTH_M) {
+            return bad(format!("depth: {} m at flat index {i}, beyond {MAX_DEPTH_M} m; depth is in metres (mark no return with 0)", self.depth[i]));
+        }
+        // the checks unproject_depth makes: a pinhole matrix and a rigid camera pose per camera
+        for (c, name) in cfg.cameras.iter().enumerate() {
+            let k = nalgebra::Matrix3::from_row_slice(&self.intrinsics[c * 9..(c + 1) * 9]);
+            crate::geometry::Intrinsics::from_matrix("intrinsics", &k).map_err(|e| PolicyError::Input(format!("camera {c} ({name}): {e}")))?;
+            let t = nalgebra::Matrix4::from_row_slice(&self.camera_to_world[c * 16..(c + 1) * 16]);
+            crate::geometry::Pose::from_matrix("camera_to_world", &t).map_err(|e| PolicyError::Input(format!("camera {c} ({name}): {e}")))?;
+        }
         crate::geometry::check_finite("proprio", &self.proprio).map_err(|e| PolicyError::Input(e.to_string()))?;
         let qn: f64 = self.proprio[3..7].iter().map(|v| v * v).sum::<f64>().sqrt();
         if (qn - 1.0).abs() > 1e-3 {
             return bad(format!("proprio: quaternion (indices 3..7, wxyz) has norm {qn:.4}, expected 1"));
+        }
+        if !(-0.05..=1.05).contains(&self.proprio[7]) {
+            return bad(format!("proprio: gripper (index 7) is {}, expected an openness in [0, 1]", self.proprio[7]));
+        }
+        if let Some(i) = self.proprio[..3].iter().position(|v| v.abs() > f64::from(MAX_DEPTH_M)) {
+            return bad(format!("proprio: position coordinate {i} is {} m, beyond {MAX_DEPTH_M} m", self.proprio[i]));
         }
         let (l, d) = self.instruction_shape;
         if l as i64 != cfg.instruction_tokens || d as i64 != cfg.instruction_dim {
@@ -194,6 +211,7 @@ impl Policy {
     /// A freshly initialised network (seeded by the config's training seed).
     pub fn untrained(config: Config, workspace: Workspace, device: Device) -> Result<Policy, PolicyError> {
         config.validate()?;
+        workspace.validate().map_err(|e| PolicyError::Input(format!("workspace: {e}")))?;
         tch::manual_seed(config.training.seed as i64);
         let vs = nn::VarStore::new(device);
         let model = Act3d::new(&vs.root(), &config);
@@ -217,9 +235,23 @@ impl Policy {
     pub fn load(dir: &Path) -> Result<Policy, PolicyError> {
         let meta = checkpoint::load_meta(dir)?;
         let mut policy = Policy::untrained(meta.config.clone(), meta.workspace, default_device())?;
-        policy.vs.load(checkpoint::weights_path(dir)).map_err(|e| {
+        let file = checkpoint::weights_path(dir);
+        policy.vs.load(&file).map_err(|e| {
             PolicyError::Checkpoint(format!("{}: weights do not fit the config's architecture ({e})", dir.display()))
         })?;
+        // vs.load ignores tensors the network lacks: a file with more (e.g. another method's
+        // weights copied into this folder) is not this checkpoint's
+        let names: std::collections::BTreeSet<String> = policy.vs.variables().into_keys().collect();
+        let extra: Vec<String> = Tensor::read_safetensors(&file)?.into_iter().map(|(n, _)| n).filter(|n| !names.contains(n)).collect();
+        if !extra.is_empty() {
+            return Err(PolicyError::Checkpoint(format!(
+                "{}: holds {} tensors a {} network does not have (e.g. {:?}): the weights are another method's",
+                file.display(),
+                extra.len(),
+                policy.config().method,
+                &extra[..extra.len().min(3)]
+            )));
+        }
         policy.meta = meta;
         Ok(policy)
     }
@@ -229,8 +261,11 @@ impl Policy {
     }
 
     pub fn set_inference_points(&mut self, points: [i64; 3]) -> Result<(), PolicyError> {
-        if points.iter().any(|&n| n <= 0) {
-            return Err(PolicyError::Input(format!("ghost_points: every stage needs at least one point, got {points:?}")));
+        if points.iter().any(|&n| n <= 0 || n > crate::config::limits::GHOST_POINTS) {
+            return Err(PolicyError::Input(format!(
+                "ghost_points: every stage needs 1 to {} points, got {points:?}",
+                crate::config::limits::GHOST_POINTS
+            )));
         }
         self.inference_points = points;
         Ok(())
@@ -436,10 +471,14 @@ mod tests {
         assert_eq!(variables(&p.vs), variables(&q.vs));
         assert_eq!(q.meta.steps_done, 7);
         assert_eq!(q.meta.workspace, ws());
-        // a write that died before config.next.json: discarded, the old checkpoint loads
+        // a write that died before config.next.json: the old checkpoint loads, and loading
+        // leaves the folder as it was (the next save overwrites the half-written file)
         std::fs::write(dir.join("model.next.safetensors"), b"half a file").unwrap();
         assert_eq!(Policy::load(&dir).unwrap().meta.steps_done, 7);
+        assert_eq!(std::fs::read(dir.join("model.next.safetensors")).unwrap(), b"half a file");
+        checkpoint::save(&dir, &mut meta, |w, _o| Ok(p.vs.save(w)?)).unwrap();
         assert!(!dir.join("model.next.safetensors").exists());
+        assert_eq!(Policy::load(&dir).unwrap().meta.steps_done, 7);
         // a damaged weights file is named
         std::fs::write(dir.join(checkpoint::WEIGHTS), b"garbage").unwrap();
         let e = Policy::load(&dir).err().unwrap().to_string();

@@ -196,8 +196,9 @@ fn forward_check<'py>(py: Python<'py>, seed: i64) -> PyResult<Bound<'py, PyDict>
 #[pyfunction]
 #[pyo3(signature = (folder, segment_length = crate::dataset::SEGMENT_LENGTH))]
 fn read_dataset<'py>(py: Python<'py>, folder: std::path::PathBuf, segment_length: usize) -> PyResult<Vec<Bound<'py, PyDict>>> {
-    if segment_length < 2 {
-        return Err(PyValueError::new_err(format!("segment_length: must be at least 2, got {segment_length}")));
+    let max = crate::config::limits::SEGMENT_LENGTH as usize;
+    if !(2..=max).contains(&segment_length) {
+        return Err(PyValueError::new_err(format!("segment_length: must be 2 to {max}, got {segment_length}")));
     }
     let samples = crate::dataset::folder_samples(&folder, segment_length).map_err(|e| PyValueError::new_err(e.to_string()))?;
     let mut out = Vec::with_capacity(samples.len());
@@ -230,12 +231,25 @@ fn read_dataset<'py>(py: Python<'py>, folder: std::path::PathBuf, segment_length
 // ---------------------------------------------------------------------------------------
 // The policy: config presets, training, load + act
 
+pyo3::create_exception!(
+    chained_policy,
+    TrainingDiverged,
+    pyo3::exceptions::PyRuntimeError,
+    "Training stopped because the loss went non-finite (lower training.learning_rate)."
+);
+
+/// Each kind of error as the Python exception a caller would catch: bad values and
+/// mismatched checkpoints ValueError, a missing checkpoint FileNotFoundError, other file
+/// trouble OSError, an interrupted training KeyboardInterrupt, a diverged one
+/// TrainingDiverged (a RuntimeError), libtorch's own RuntimeError.
 fn policy_error(e: crate::error::PolicyError) -> PyErr {
     use crate::error::PolicyError as E;
     match e {
-        E::Input(_) | E::Config(_) | E::Dataset(_) => PyValueError::new_err(e.to_string()),
-        E::Checkpoint(_) | E::Io { .. } => pyo3::exceptions::PyFileNotFoundError::new_err(e.to_string()),
-        E::Stopped(_) => pyo3::exceptions::PyKeyboardInterrupt::new_err(e.to_string()),
+        E::Input(_) | E::Config(_) | E::Dataset(_) | E::Checkpoint(_) => PyValueError::new_err(e.to_string()),
+        E::MissingCheckpoint(_) => pyo3::exceptions::PyFileNotFoundError::new_err(e.to_string()),
+        E::Io { .. } => pyo3::exceptions::PyOSError::new_err(e.to_string()),
+        E::Interrupted(_) => pyo3::exceptions::PyKeyboardInterrupt::new_err(e.to_string()),
+        E::Diverged(_) => TrainingDiverged::new_err(e.to_string()),
         E::Torch(_) => pyo3::exceptions::PyRuntimeError::new_err(e.to_string()),
     }
 }
@@ -419,9 +433,24 @@ fn points_arg(points: Option<Vec<i64>>) -> PyResult<Option<[i64; 3]>> {
 
 /// A keypose policy: `Policy.load(dir)` or `Policy.untrained(config, workspace_min,
 /// workspace_max)`; `act(observation)` returns the keypose and timings.
-#[pyclass(name = "Policy", unsendable)]
+///
+/// Usable from any Python thread: calls are serialised by a lock (libtorch runs one
+/// forward pass at a time per policy anyway).
+#[pyclass(name = "Policy")]
 struct PyPolicy {
-    inner: crate::policy::Policy,
+    inner: std::sync::Mutex<crate::policy::Policy>,
+}
+
+impl PyPolicy {
+    fn new(policy: crate::policy::Policy) -> PyPolicy {
+        PyPolicy { inner: std::sync::Mutex::new(policy) }
+    }
+
+    fn policy(&self) -> PyResult<std::sync::MutexGuard<'_, crate::policy::Policy>> {
+        self.inner.lock().map_err(|_| {
+            pyo3::exceptions::PyRuntimeError::new_err("the policy failed inside an earlier call and cannot be used; load it again")
+        })
+    }
 }
 
 fn action_dict<'py>(py: Python<'py>, a: &crate::policy::KeyposeAction) -> PyResult<Bound<'py, PyDict>> {
@@ -466,46 +495,43 @@ fn action_dict<'py>(py: Python<'py>, a: &crate::policy::KeyposeAction) -> PyResu
 impl PyPolicy {
     #[staticmethod]
     fn load(path: std::path::PathBuf) -> PyResult<PyPolicy> {
-        Ok(PyPolicy { inner: crate::policy::Policy::load(&path).map_err(policy_error)? })
+        Ok(PyPolicy::new(crate::policy::Policy::load(&path).map_err(policy_error)?))
     }
 
     #[staticmethod]
     fn untrained(config: &Bound<'_, PyAny>, workspace_min: [f64; 3], workspace_max: [f64; 3]) -> PyResult<PyPolicy> {
         let cfg = config_arg(config)?;
         let ws = crate::act3d::Workspace { min: workspace_min, max: workspace_max };
-        if (0..3).any(|a| !(ws.min[a] < ws.max[a])) {
-            return Err(PyValueError::new_err(format!("workspace: min {workspace_min:?} must be below max {workspace_max:?}")));
-        }
         let inner = crate::policy::Policy::untrained(cfg, ws, crate::policy::default_device()).map_err(policy_error)?;
-        Ok(PyPolicy { inner })
+        Ok(PyPolicy::new(inner))
     }
 
     /// The checkpoint's config.json as a dict (config, workspace, data, steps_done, ...).
     #[getter]
     fn meta<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyAny>> {
-        json_to_py(py, &serde_json::to_string(&self.inner.meta).expect("meta serialises"))
+        json_to_py(py, &serde_json::to_string(&self.policy()?.meta).expect("meta serialises"))
     }
 
     #[getter]
-    fn cameras(&self) -> Vec<String> {
-        self.inner.config().cameras.clone()
+    fn cameras(&self) -> PyResult<Vec<String>> {
+        Ok(self.policy()?.config().cameras.clone())
     }
 
     #[getter]
-    fn image_size(&self) -> i64 {
-        self.inner.config().image_size
+    fn image_size(&self) -> PyResult<i64> {
+        Ok(self.policy()?.config().image_size)
     }
 
     /// Ghost points per stage at inference.
     #[getter]
-    fn get_ghost_points(&self) -> Vec<i64> {
-        self.inner.inference_points.to_vec()
+    fn get_ghost_points(&self) -> PyResult<Vec<i64>> {
+        Ok(self.policy()?.inference_points.to_vec())
     }
 
     #[setter]
     fn set_ghost_points(&mut self, points: Vec<i64>) -> PyResult<()> {
         let p = points_arg(Some(points))?.expect("given");
-        self.inner.set_inference_points(p).map_err(policy_error)
+        self.policy()?.set_inference_points(p).map_err(policy_error)
     }
 
     /// The next keypose for one observation dict: images (ncam, H, W, 3) uint8, depth
@@ -513,7 +539,7 @@ impl PyPolicy {
     /// proprio (8,), instruction_tokens (L, 384), instruction_mask (L,) bool.
     fn act<'py>(&self, py: Python<'py>, observation: &Bound<'py, PyDict>) -> PyResult<Bound<'py, PyDict>> {
         let obs = observation_arg(observation)?;
-        let a = self.inner.act(&obs).map_err(policy_error)?;
+        let a = self.policy()?.act(&obs).map_err(policy_error)?;
         action_dict(py, &a)
     }
 }
@@ -558,6 +584,7 @@ fn chained_policy(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(unproject_depth, m)?)?;
     m.add_function(wrap_pyfunction!(forward_check, m)?)?;
     m.add_function(wrap_pyfunction!(read_dataset, m)?)?;
+    m.add("TrainingDiverged", m.py().get_type::<TrainingDiverged>())?;
     m.add_function(wrap_pyfunction!(default_config, m)?)?;
     m.add_function(wrap_pyfunction!(validate_config, m)?)?;
     m.add_function(wrap_pyfunction!(train, m)?)?;

@@ -201,6 +201,13 @@ pub struct TrainSummary {
 /// policy of another method; the architecture of those parts and the demos must match.
 fn init_from_keypose_checkpoint(policy: &mut Policy, dir: &Path, cfg: &Config, info: &DataInfo) -> Result<String, PolicyError> {
     let meta = checkpoint::load_meta(dir)?;
+    if !meta.config.has_keypose_head() {
+        return Err(PolicyError::Checkpoint(format!(
+            "{}: is a {} checkpoint, whose keypose weights are never trained; start from an act3d_planner (or chained_diffuser) checkpoint",
+            dir.display(),
+            meta.config.method
+        )));
+    }
     let (a, b) = (&meta.config, cfg);
     let same = a.cameras == b.cameras
         && a.image_size == b.image_size
@@ -462,7 +469,7 @@ impl Trainer<'_> {
         parts.push(("total", loss.shallow_clone()));
         let total = loss.double_value(&[]);
         if !total.is_finite() {
-            return Err(PolicyError::Stopped(format!("loss is {total} at step {step}; lower training.learning_rate")));
+            return Err(PolicyError::Diverged(format!("loss is {total} at step {step}; lower training.learning_rate")));
         }
         laps.lap("losses");
         self.opt.zero_grad();
@@ -659,7 +666,7 @@ pub fn train(
                     meta.last_losses = Some(last.clone());
                     save(&mut meta, trainer.policy, trainer.opt)?;
                 }
-                return Err(PolicyError::Stopped(format!("{why} (checkpoint saved at step {done})")));
+                return Err(PolicyError::Interrupted(format!("{why} (checkpoint saved at step {done})")));
             }
         }
     }
