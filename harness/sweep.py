@@ -104,6 +104,8 @@ class Spec:
     perturb_groups: list = dataclasses.field(default_factory=lambda: ["A", "B"])
     # DART-style noise in the recorded demos: tasks.expert.Perturbation's settings ({}: plain demos)
     demo_perturbation: dict = dataclasses.field(default_factory=dict)
+    # config overrides for every training job, e.g. { "training.rotation_weight" = 10 }
+    train_overrides: dict = dataclasses.field(default_factory=dict)
 
     @staticmethod
     def load(path: str | Path) -> "Spec":
@@ -123,8 +125,19 @@ class Spec:
                 raise ValueError(f"{path}: unknown camera setting {c!r}; use {', '.join(CAMERAS)}")
         if spec.episodes <= 0 or spec.demos < 0 or spec.workers <= 0:
             raise ValueError(f"{path}: episodes and workers must be positive, demos >= 0")
+        import chained_policy as cp
+
+        from harness.policy_cli import apply_override
         from tasks.expert import Perturbation
 
+        for method in [m for m in spec.methods if m != "expert"]:
+            cfg = cp.default_config(spec.preset, method)
+            try:
+                for key, value in spec.train_overrides.items():
+                    apply_override(cfg, f"{key}={json.dumps(value)}")
+                cp.validate_config(cfg)
+            except ValueError as e:
+                raise ValueError(f"{path}: train_overrides for {method}: {e}") from None
         try:
             Perturbation(**spec.demo_perturbation)
         except (TypeError, ValueError) as e:
@@ -171,7 +184,7 @@ def plan(spec: Spec) -> list[Job]:
                 jobs.append(Job("train", train_job_name(task, method, seed),
                                 {"task": task, "method": method, "preset": spec.preset, "seed": seed, "demos": demos,
                                  "out": checkpoint_dir(out, task, method, seed), "steps": spec.steps.get(method),
-                                 "init_from": init_from}, after))
+                                 "init_from": init_from, "overrides": spec.train_overrides}, after))
         from tasks import registry
 
         cameras = [c for c in spec.cameras if c == "default" or registry.task_class(task).GROUP in spec.perturb_groups]
@@ -276,7 +289,7 @@ def plan_ablation(ab: Ablation) -> list[Job]:
                 jobs.append(Job("train", after, {"task": task, "method": ab.method, "preset": base.preset, "seed": seed,
                                                  "demos": str(Path(base.out) / "demos" / task), "out": ckpt,
                                                  "steps": ab.steps or base.steps.get(ab.method), "init_from": init_from,
-                                                 "overrides": {ab.factor: value}}, deps))
+                                                 "overrides": {**base.train_overrides, ab.factor: value}}, deps))
             jobs.append(Job("eval", f"eval {task} {arm} {ab.camera}",
                             {"task": task, "method": ab.method, "checkpoint": ckpt, "episodes": ab.episodes,
                              "camera_perturb": ab.camera == "perturbed", "results": str(Path(ab.out) / "results.sqlite"),

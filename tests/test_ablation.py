@@ -116,6 +116,14 @@ def test_spec_demo_perturbation_is_checked_and_reaches_the_demo_jobs(tmp_path):
         bad = _write(tmp_path, "b.toml", BASE.format(out=tmp_path / "b") + f"demo_perturbation = {body}\n")
         with pytest.raises(ValueError, match=message):
             sweep.load(bad)
+    # train_overrides: checked against each method's config, carried by every training job
+    good = _write(tmp_path, "o.toml", BASE.format(out=tmp_path / "o") + 'train_overrides = { "training.rotation_weight" = 10.0 }\n')
+    jobs = [j for j in sweep.plan(sweep.load(good)) if j.kind == "train"]
+    assert jobs and all(j.args["overrides"] == {"training.rotation_weight": 10.0} for j in jobs)
+    for body, message in {'{ "training.no_such" = 1 }': "training.no_such", '{ "training.rotation_weight" = -1.0 }': "train_overrides"}.items():
+        bad = _write(tmp_path, "b.toml", BASE.format(out=tmp_path / "b") + f"train_overrides = {body}\n")
+        with pytest.raises(ValueError, match=message):
+            sweep.load(bad)
 
 
 def test_demos_recorded_with_other_perturbation_settings_are_refused(tmp_path):

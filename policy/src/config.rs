@@ -467,6 +467,9 @@ impl Config {
         if !(t.learning_rate.is_finite() && t.learning_rate > 0.0) || !(t.weight_decay.is_finite() && t.weight_decay >= 0.0) {
             return err(format!("training: learning_rate must be positive and weight_decay >= 0, got {} and {}", t.learning_rate, t.weight_decay));
         }
+        if !(t.rotation_weight.is_finite() && t.rotation_weight >= 0.0) || !(t.gripper_weight.is_finite() && t.gripper_weight >= 0.0) {
+            return err(format!("training: rotation_weight and gripper_weight must be finite and >= 0, got {} and {}", t.rotation_weight, t.gripper_weight));
+        }
         let a = &t.augment;
         let [lo, hi] = a.crop_scale;
         if !(lo.is_finite() && hi.is_finite() && 0.5 <= lo && lo <= hi && hi <= 1.5) {
