@@ -131,7 +131,7 @@ def main(args) -> int:
             outcomes = demos.record(args.task, args.episodes, Path(args.out), args.seed_start, args.workers,
                                     args.all_frames, args.resolution, progress=not args.json,
                                     detour=args.detour, detour_sign=args.detour_sign,
-                                    perturbation=perturbation if perturbation.active else None)
+                                    perturbation=perturbation)
         except (KeyError, ValueError) as e:
             print(f"error: {e.args[0] if e.args else e}", file=sys.stderr)
             return 2

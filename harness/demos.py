@@ -207,8 +207,10 @@ def recorded_perturbation(path: Path) -> dict | None:
 
     with open(path, "rb") as f:
         for _, _, msg in make_reader(f).iter_messages(topics=[S.TOPIC_EPISODE]):
+            from tasks.expert import Perturbation
+
             pert = json.loads(msg.data).get("perturbation")
-            return None if pert is None else {k: pert[k] for k in ("posture_std", "position_std", "rotation_std_deg")}
+            return None if pert is None else {k: pert[k] for k in Perturbation.SETTINGS}
     return None
 
 
@@ -220,7 +222,10 @@ def record(task: str, episodes: int, out_dir: Path, seed_start: int | None = Non
     `detour` > 0 records two-mode demonstrations (ExpertRunner's detour; the side from
     `detour_sign`, or drawn from each seed when None). `perturbation` (tasks.expert.Perturbation,
     its seed ignored: each episode's draws are seeded by the episode's seed) records
-    DART-style perturbed demonstrations."""
+    DART-style perturbed demonstrations; None or one with every setting 0: plain demos."""
+    if perturbation is not None and not perturbation.active:
+        perturbation = None
+    wanted = None if perturbation is None else perturbation.settings()
     cls = registry.task_class(task)
     seed_start = registry.TRAIN_SEED_START if seed_start is None else seed_start
     resolution = resolution or rig.RESOLUTIONS["cpu"]
@@ -232,9 +237,9 @@ def record(task: str, episodes: int, out_dir: Path, seed_start: int | None = Non
         seed, variation = seed_start + ep, ep % len(cls.VARIATIONS)
         path = out_dir / episode_name(task, variation, seed)
         if path.exists() and is_complete(path):
-            wanted = perturbation.settings() if perturbation is not None and perturbation.active else None
-            if recorded_perturbation(path) != wanted:
-                raise ValueError(f"{path} was recorded with perturbation {recorded_perturbation(path)}, not {wanted}: "
+            found = recorded_perturbation(path)
+            if found != wanted:
+                raise ValueError(f"{path} was recorded with perturbation {found}, not {wanted}: "
                                  "record these settings into another folder")
             outcomes.append(RecordOutcome(seed, variation, "skipped", str(path)))
         else:

@@ -141,7 +141,7 @@ class Spec:
         try:
             Perturbation(**spec.demo_perturbation)
         except (TypeError, ValueError) as e:
-            raise ValueError(f"{path}: demo_perturbation: {e}; keys: posture_std, position_std, rotation_std_deg") from None
+            raise ValueError(f"{path}: demo_perturbation: {e}; keys: {', '.join(Perturbation.SETTINGS)}") from None
         return spec
 
 
@@ -441,9 +441,8 @@ def run_job(job: Job) -> dict:
 
         from tasks.expert import Perturbation
 
-        pert = Perturbation(**a.get("perturbation", {}))
         outcomes = demos.record(a["task"], a["episodes"], Path(a["out"]), progress=False,
-                                perturbation=pert if pert.active else None)
+                                perturbation=Perturbation(**a.get("perturbation", {})))
         failed = [o for o in outcomes if o.status == "failed"]
         recorded = len(list(Path(a["out"]).glob("*.mcap")))
         if recorded == 0:

@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import dataclasses
 import time
-from typing import Iterator
+from typing import ClassVar, Iterator
 
 import numpy as np
 from scipy.spatial.transform import Rotation, Slerp
@@ -58,9 +58,10 @@ class Perturbation:
     position_std: float = 0.0
     rotation_std_deg: float = 0.0
     seed: int = 0
+    SETTINGS: ClassVar[tuple[str, ...]] = ("posture_std", "position_std", "rotation_std_deg")  # all but the seed
 
     def __post_init__(self):
-        for name in ("posture_std", "position_std", "rotation_std_deg"):
+        for name in self.SETTINGS:
             v = getattr(self, name)
             if not (np.isfinite(v) and v >= 0):
                 raise ValueError(f"perturbation {name}={v}: expected a finite value >= 0")
@@ -70,11 +71,10 @@ class Perturbation:
 
     @property
     def active(self) -> bool:
-        return self.posture_std > 0 or self.position_std > 0 or self.rotation_std_deg > 0
+        return any(getattr(self, name) > 0 for name in self.SETTINGS)
 
     def settings(self) -> dict:
-        return {"posture_std": self.posture_std, "position_std": self.position_std,
-                "rotation_std_deg": self.rotation_std_deg}
+        return {name: getattr(self, name) for name in self.SETTINGS}
 
 
 def detour_axis(move: np.ndarray) -> np.ndarray:

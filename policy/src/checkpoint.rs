@@ -116,9 +116,8 @@ fn journal_is_certain(dir: &Path) -> bool {
 /// Before reading a checkpoint: complete an interrupted write only when that is certain
 /// (`journal_is_certain`), saying so in a line on stderr; otherwise touch nothing.
 fn recover_for_reading(dir: &Path) -> Result<(), PolicyError> {
-    let pending = NEXT.iter().any(|(from, _)| dir.join(from).exists());
-    if !pending || !dir.join(NEXT[2].0).exists() || !journal_is_certain(dir) {
-        return Ok(()); // an incomplete journal is left for the writer (training discards it)
+    if !journal_is_certain(dir) {
+        return Ok(()); // no journal, or an incomplete one: left for the writer (its next save replaces it)
     }
     finish_journal(dir)?;
     eprintln!("{}: completed a checkpoint write that was interrupted (its config and weights agree)", dir.display());

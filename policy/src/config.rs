@@ -388,7 +388,7 @@ impl Config {
     }
 
     /// Every rule a config must satisfy, with what to change. Every size has an upper
-    /// bound (`LIMITS`), so that no setting can ask for an allocation that aborts.
+    /// bound (`limits`), so that no setting can ask for an allocation that aborts.
     pub fn validate(&self) -> Result<(), ConfigError> {
         let err = |m: String| Err(ConfigError(m));
         for (name, value, max) in self.sizes() {

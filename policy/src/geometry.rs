@@ -162,6 +162,14 @@ impl Intrinsics {
     }
 }
 
+/// Camera `c`'s intrinsics and camera-to-world pose out of row-major (ncam, 3, 3) and
+/// (ncam, 4, 4) buffers, checked: a pinhole matrix and a rigid, non-mirrored pose.
+pub fn camera_from_rows(intrinsics: &[f64], camera_to_world: &[f64], c: usize) -> Result<(Intrinsics, Pose), GeometryError> {
+    let k = Intrinsics::from_matrix("intrinsics", &Matrix3::from_row_slice(&intrinsics[c * 9..(c + 1) * 9]))?;
+    let t = Pose::from_matrix("camera_to_world", &Matrix4::from_row_slice(&camera_to_world[c * 16..(c + 1) * 16]))?;
+    Ok((k, t))
+}
+
 /// World points of a depth image: one point per pixel, row-major (H*W), and a validity
 /// flag per pixel (depth finite and > 0). Invalid pixels get the point (0, 0, 0).
 ///

@@ -64,10 +64,8 @@ impl Observation {
         }
         // the checks unproject_depth makes: a pinhole matrix and a rigid camera pose per camera
         for (c, name) in cfg.cameras.iter().enumerate() {
-            let k = nalgebra::Matrix3::from_row_slice(&self.intrinsics[c * 9..(c + 1) * 9]);
-            crate::geometry::Intrinsics::from_matrix("intrinsics", &k).map_err(|e| PolicyError::Input(format!("camera {c} ({name}): {e}")))?;
-            let t = nalgebra::Matrix4::from_row_slice(&self.camera_to_world[c * 16..(c + 1) * 16]);
-            crate::geometry::Pose::from_matrix("camera_to_world", &t).map_err(|e| PolicyError::Input(format!("camera {c} ({name}): {e}")))?;
+            crate::geometry::camera_from_rows(&self.intrinsics, &self.camera_to_world, c)
+                .map_err(|e| PolicyError::Input(format!("camera {c} ({name}): {e}")))?;
         }
         crate::geometry::check_finite("proprio", &self.proprio).map_err(|e| PolicyError::Input(e.to_string()))?;
         let qn: f64 = self.proprio[3..7].iter().map(|v| v * v).sum::<f64>().sqrt();

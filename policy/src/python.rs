@@ -1,14 +1,14 @@
 //! The pyo3 module `chained_policy`: numpy in and out, errors as Python exceptions that
 //! name the bad argument. Conversion and validation only; the work lives in the crate.
 
-use nalgebra::{Matrix3, Matrix4};
+use nalgebra::Matrix4;
 use numpy::ndarray::{Array, ArrayD, IxDyn};
 use numpy::{IntoPyArray, PyArrayDyn, PyReadonlyArrayDyn, PyUntypedArrayMethods};
 use pyo3::exceptions::{PyTypeError, PyValueError};
 use pyo3::prelude::*;
 use pyo3::types::{PyDict, PyList};
 
-use crate::geometry::{self, check_finite, GeometryError, Intrinsics, Pose};
+use crate::geometry::{self, check_finite, GeometryError, Pose};
 
 fn value_error(e: GeometryError) -> PyErr {
     PyValueError::new_err(e.to_string())
@@ -165,8 +165,7 @@ fn unproject_depth<'py>(
     let mut points = Vec::with_capacity(ncam * h * w * 3);
     let mut valid = Vec::with_capacity(ncam * h * w);
     for c in 0..ncam {
-        let kc = Intrinsics::from_matrix("intrinsics", &Matrix3::from_row_slice(&k[c * 9..(c + 1) * 9])).map_err(value_error)?;
-        let tc = Pose::from_matrix("camera_to_world", &matrix4_arg(&t[c * 16..(c + 1) * 16])).map_err(value_error)?;
+        let (kc, tc) = geometry::camera_from_rows(&k, &t, c).map_err(value_error)?;
         let (p, v) = geometry::unproject_depth(&depth_f32[c * h * w..(c + 1) * h * w], h, w, &kc, &tc);
         points.extend(p.into_iter().flatten());
         valid.extend(v);
