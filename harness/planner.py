@@ -169,11 +169,13 @@ def _tcp_poses(planner, root, qpos, positions, goal_world):
     return poses
 
 
-def plan_to_pose(planner, task, qpos, goal_world, dt: float, ignore=(), posture=None):
+def plan_to_pose(planner, task, qpos, goal_world, dt: float, ignore=(), posture=None, kinds=None):
     """A collision-aware joint path from `qpos` to the TCP pose `goal_world`, returned as
     TCP poses in the world (one per control step). The goal configuration is the IK
     solution nearest to `posture` (default `qpos`; a perturbed posture gives the same hand
-    pose in another arm configuration). Raises ExpertFailure('planner_failed')."""
+    pose in another arm configuration). A pure function of its inputs (see rrt_plan).
+    `kinds` (a collections.Counter, optional) counts the kind of plan made: "straight",
+    "rrt" or "screw". Raises ExpertFailure('planner_failed')."""
     import numpy as np
 
     from tasks.expert import ExpertFailure
@@ -181,19 +183,21 @@ def plan_to_pose(planner, task, qpos, goal_world, dt: float, ignore=(), posture=
     root = _prepare(planner, task, ignore)
     solutions = _ranked_solutions(planner, root, goal_world, qpos if posture is None else posture)
     # the straight joint-space line to the best solution when that is collision-free, else
-    # RRTConnect in joint space, else a screw motion
+    # RRTConnect in joint space (seeded: reproducible), else a screw motion
     with stdout_to_stderr():
-        result = straight_joint_plan(planner, qpos, solutions[0], dt)
+        result, kind = straight_joint_plan(planner, qpos, solutions[0], dt), "straight"
         # RRTConnect to the best solution first: given several goals it reaches whichever its
         # random trees meet first, and every later Cartesian move inherits that arm posture
         if result["status"] != "Success":
-            result = planner.plan_qpos_to_qpos(solutions[:1], qpos, time_step=dt, planning_time=2.0)
+            result, kind = rrt_plan(planner, solutions[:1], qpos, dt), "rrt"
         if result["status"] != "Success" and len(solutions) > 1:
-            result = planner.plan_qpos_to_qpos(solutions[1:5], qpos, time_step=dt, planning_time=2.0)
+            result, kind = rrt_plan(planner, solutions[1:5], qpos, dt), "rrt"
         if result["status"] != "Success":
-            result = planner.plan_screw(_in_base(root, goal_world), qpos, time_step=dt)
+            result, kind = planner.plan_screw(_in_base(root, goal_world), qpos, time_step=dt), "screw"
         if result["status"] != "Success":
             raise ExpertFailure("planner_failed", f"no plan to {np.round(goal_world, 3).tolist()}: {result['status']}")
+    if kinds is not None:
+        kinds[kind] += 1
     return _tcp_poses(planner, root, qpos, result["position"], goal_world)
 
 
@@ -220,6 +224,53 @@ def plan_via_pose(planner, task, qpos, via_world, goal_world, dt: float, ignore=
     if _collides(planner, position):
         raise ExpertFailure("planner_failed", f"the detour through {np.round(via_world[:3], 3).tolist()} is blocked")
     return _tcp_poses(planner, root, qpos, position, goal_world)
+
+
+RRT_PLANNING_TIME = 2.0  # s, the wall-clock budget of one RRTConnect query (mplib has no iteration limit)
+
+
+@functools.lru_cache(maxsize=1)
+def _ompl_set_seed():
+    """OMPL's `ompl::RNG::setSeed`, from the libompl that mplib's extension links (mplib
+    0.1.1 does not expose it). It reseeds the generator from which every new OMPL random
+    number generator takes its seed; mplib builds a new RRTConnect (and so a new state
+    sampler) for each query, so seeding right before a query fixes every sample it draws."""
+    import ctypes
+    import glob
+
+    import mplib.pymp  # noqa: F401  (loads libompl: the library opened below is that one)
+
+    folder = os.path.join(os.path.dirname(os.path.dirname(mplib.__file__)), "mplib.libs")
+    libs = sorted(glob.glob(os.path.join(folder, "libompl*.so*")))
+    symbol = "_ZN4ompl3RNG7setSeedEm"  # ompl::RNG::setSeed(std::uint_fast32_t)
+    try:
+        set_seed = getattr(ctypes.CDLL(libs[0]), symbol)
+    except (IndexError, OSError, AttributeError) as e:
+        raise RuntimeError(f"reproducible planning needs OMPL's RNG::setSeed from the libompl bundled with mplib "
+                           f"(looked in {folder}: {e or 'no libompl'}); install mplib as requirements.lock pins it") from None
+    set_seed.argtypes, set_seed.restype = [ctypes.c_ulong], None
+    return set_seed
+
+
+def plan_seed(qpos, goals) -> int:
+    """The OMPL seed of an RRTConnect query: a checksum of its start and goal configurations,
+    so that the same query always draws the same samples (and an episode, whose queries are
+    a pure function of its key, plans the same motions in every process)."""
+    import zlib
+
+    import numpy as np
+
+    data = b"".join(np.ascontiguousarray(q, dtype=np.float64).tobytes() for q in [qpos, *goals])
+    return zlib.crc32(data) or 1  # OMPL refuses the seed 0
+
+
+def rrt_plan(planner, goals, qpos, dt: float) -> dict:
+    """mplib's RRTConnect query (joint space, to whichever of `goals` its trees meet first),
+    seeded by plan_seed. Reproducible whenever the query ends before RRT_PLANNING_TIME, as
+    every successful one here does within a fraction of it; a query that needs the whole
+    budget could still end differently on a slower or busier machine."""
+    _ompl_set_seed()(plan_seed(qpos, goals))
+    return planner.plan_qpos_to_qpos(goals, qpos, time_step=dt, planning_time=RRT_PLANNING_TIME)
 
 
 ROOMY_JOINT_MARGIN = 0.3  # rad to the nearest joint limit: a goal configuration with room to move

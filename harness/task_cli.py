@@ -80,7 +80,8 @@ def check(task: str, episodes: int, seed_start: int | None, variation: int | Non
             else:
                 failures[result.failure_reason] += 1
             rows.append({"seed": seed, "variation": v, "success": result.success_once, "failure_reason": result.failure_reason,
-                         "detail": result.detail, "control_steps": result.control_steps, "seconds": round(result.seconds, 2)})
+                         "detail": result.detail, "control_steps": result.control_steps, "seconds": round(result.seconds, 2),
+                         "plans": result.plans, "trajectory_digest": result.digest()})
             print(f"  {task} seed {seed} var {v}: {'ok' if result.success_once else 'FAIL ' + str(result.failure_reason) + ' ' + result.detail}"
                   f" ({result.control_steps} steps, {result.seconds:.1f} s)", file=sys.stderr, flush=True)
     finally:

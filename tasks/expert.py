@@ -15,6 +15,7 @@ Segment kinds, as TASKS.md prescribes:
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 import time
 from typing import ClassVar, Iterator
@@ -213,6 +214,18 @@ class ExpertResult:
     control_steps: int
     seconds: float
     trajectory: dict  # per control step: tcp pose, gripper, qpos, qvel, action
+    plans: dict  # how many free moves were planned as a straight joint line, by RRTConnect, as a screw
+
+    def digest(self) -> str:
+        """A checksum of the trajectory (every recorded value's bytes): equal digests mean the
+        same episode, step for step."""
+        import hashlib
+
+        h = hashlib.sha256()
+        for key in sorted(self.trajectory):
+            h.update(key.encode())
+            h.update(np.ascontiguousarray(self.trajectory[key], dtype=np.float64).tobytes())
+        return h.hexdigest()[:16]
 
 
 class ExpertRunner:
@@ -239,6 +252,7 @@ class ExpertRunner:
         self.target_gripper = control.gripper_openness(env)
         self.record = {"tcp_pose": [], "gripper": [], "qpos": [], "qvel": [], "action": [], "gripper_target": []}
         self._planner = None
+        self.plans = collections.Counter()  # kinds of free-move plan (harness.planner.plan_to_pose)
         self.on_step = None  # optional callback(runner) after every control step
 
     # -- bookkeeping -------------------------------------------------------------------
@@ -297,7 +311,7 @@ class ExpertRunner:
                     return poses
                 except ExpertFailure:
                     self.detours["blocked"] += 1  # this move keeps the planner's path
-            return plan_to_pose(planner, self.task, qpos, goal, self.dt, ignore=ignore, posture=posture)
+            return plan_to_pose(planner, self.task, qpos, goal, self.dt, ignore=ignore, posture=posture, kinds=self.plans)
         finally:
             planner.joint_vel_limits, planner.joint_acc_limits = vel, acc
 
@@ -380,4 +394,5 @@ class ExpertRunner:
             control_steps=self.steps,
             seconds=time.perf_counter() - t0,
             trajectory={k: np.asarray(v) for k, v in self.record.items()},
+            plans=dict(self.plans),
         )

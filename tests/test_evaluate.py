@@ -182,9 +182,9 @@ def test_sweep_killed_with_kill_9_and_resumed_ends_with_the_rows_of_an_uninterru
     spec_b.write_text(SPEC.format(out=tmp_path / "b"))
     r = run("sweep", str(spec_b), "--json")
     assert r.returncode == 0, r.stderr[-3000:]
-    # the same episode keys, each once; not the same outcomes: close_door's expert plans its free moves with mplib's
-    # RRT, so an episode can succeed in one run and fail in the next (seen in a fresh-clone CI run)
-    assert [row[:-1] for row in resumed] == [row[:-1] for row in outcome(tmp_path / "b" / "results.sqlite")]
+    # the same episodes with the same outcomes: planning is reproducible (harness.planner.rrt_plan), so a resumed
+    # sweep and an uninterrupted one agree episode for episode
+    assert resumed == outcome(tmp_path / "b" / "results.sqlite")
     assert len(resumed) == 6
 
 
