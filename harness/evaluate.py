@@ -273,8 +273,8 @@ class Executor:
     def planned_targets(self, res: EpisodeResult, keypose: np.ndarray) -> list[np.ndarray]:
         """act3d_planner: a collision-aware plan to the keypose (straight line for short
         moves and while holding something), screw motion as the fallback."""
-        from harness.planner import panda_planner, plan_to_pose
-        from tasks.expert import ExpertFailure, interpolate
+        from harness.planner import PlanningFailure, panda_planner, plan_to_pose
+        from tasks.expert import interpolate
 
         t = time.perf_counter()
         start = control.tcp_pose(self.env)
@@ -287,10 +287,8 @@ class Executor:
                 qpos = control.qpos(self.env)
                 try:
                     poses = plan_to_pose(self._planner, self.task, qpos, keypose[:7], 1.0 / self.freq)
-                except ExpertFailure:
+                except PlanningFailure:  # no joint solution or no path: the straight Cartesian line
                     poses = interpolate(start, keypose[:7], 1.0 / self.freq, 0.2)
-        except ExpertFailure as e:
-            raise EpisodeFailure("planner_failed" if e.reason != "ik_failed" else "ik_failed", e.detail) from e
         finally:
             res.planner_s += time.perf_counter() - t
         if not poses:

@@ -11,6 +11,16 @@ import sys
 PLANNER_MOVE_GROUP = "panda_hand_tcp"
 
 
+class PlanningFailure(Exception):
+    """No motion to a pose: `reason` is "ik_failed" (no joint solution) or "planner_failed"
+    (no collision-free path); both are episode failure reasons."""
+
+    def __init__(self, reason: str, detail: str = ""):
+        super().__init__(f"{reason}: {detail}" if detail else reason)
+        self.reason = reason
+        self.detail = detail
+
+
 @functools.lru_cache(maxsize=1)
 def panda_paths() -> tuple[str, str]:
     from mani_skill.agents.robots.panda.panda import Panda
@@ -132,14 +142,13 @@ def _ranked_solutions(planner, root, pose_world, qpos):
     controller closes the rest; the first restart from `qpos`), best first: the nearest to
     `qpos` among those with room to move (a far one swings the wrist through turns that
     fling a held object); with no such solution, the most room. Raises
-    ExpertFailure('ik_failed')."""
+    PlanningFailure('ik_failed')."""
     import numpy as np
 
-    from tasks.expert import ExpertFailure
 
     status, solutions = solve_ik(planner, _in_base(root, pose_world), qpos, n_starts=40, threshold=2e-3)
     if not solutions:
-        raise ExpertFailure("ik_failed", f"no joint solution for {np.round(pose_world, 3).tolist()}: {status}")
+        raise PlanningFailure("ik_failed", f"no joint solution for {np.round(pose_world, 3).tolist()}: {status}")
     arm = len(planner.move_group_joint_indices)
 
     def score(s):
@@ -175,10 +184,9 @@ def plan_to_pose(planner, task, qpos, goal_world, dt: float, ignore=(), posture=
     solution nearest to `posture` (default `qpos`; a perturbed posture gives the same hand
     pose in another arm configuration). A pure function of its inputs (see rrt_plan).
     `kinds` (a collections.Counter, optional) counts the kind of plan made: "straight",
-    "rrt" or "screw". Raises ExpertFailure('planner_failed')."""
+    "rrt" or "screw". Raises PlanningFailure('planner_failed')."""
     import numpy as np
 
-    from tasks.expert import ExpertFailure
 
     root = _prepare(planner, task, ignore)
     solutions = _ranked_solutions(planner, root, goal_world, qpos if posture is None else posture)
@@ -195,7 +203,7 @@ def plan_to_pose(planner, task, qpos, goal_world, dt: float, ignore=(), posture=
         if result["status"] != "Success":
             result, kind = planner.plan_screw(_in_base(root, goal_world), qpos, time_step=dt), "screw"
         if result["status"] != "Success":
-            raise ExpertFailure("planner_failed", f"no plan to {np.round(goal_world, 3).tolist()}: {result['status']}")
+            raise PlanningFailure("planner_failed", f"no plan to {np.round(goal_world, 3).tolist()}: {result['status']}")
     if kinds is not None:
         kinds[kind] += 1
     return _tcp_poses(planner, root, qpos, result["position"], goal_world)
@@ -206,11 +214,10 @@ def plan_via_pose(planner, task, qpos, via_world, goal_world, dt: float, ignore=
     stopping there: one time-parametrised joint spline through the start, an IK solution of
     the via pose and one of the goal (each the best by the ranking above, the goal's taken
     relative to the via's). Used for demonstrations with two path modes (a detour to either
-    side, `harness demos record --detour`). Raises ExpertFailure('planner_failed') when a
+    side, `harness demos record --detour`). Raises PlanningFailure('planner_failed') when a
     leg is blocked: the caller decides whether to fall back to `plan_to_pose`."""
     import numpy as np
 
-    from tasks.expert import ExpertFailure
 
     root = _prepare(planner, task, ignore)
     arm = planner.move_group_joint_indices
@@ -222,7 +229,7 @@ def plan_via_pose(planner, task, qpos, via_world, goal_world, dt: float, ignore=
         _, position, _, _, _ = planner.TOPP(knots, dt)
     # the spline bends away from the two joint-space lines: check what will be executed
     if _collides(planner, position):
-        raise ExpertFailure("planner_failed", f"the detour through {np.round(via_world[:3], 3).tolist()} is blocked")
+        raise PlanningFailure("planner_failed", f"the detour through {np.round(via_world[:3], 3).tolist()} is blocked")
     return _tcp_poses(planner, root, qpos, position, goal_world)
 
 

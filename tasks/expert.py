@@ -24,6 +24,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation, Slerp
 
 from harness import control
+from harness.planner import PlanningFailure, panda_planner, plan_to_pose, plan_via_pose
 from tasks.base import success_of
 
 LINEAR_SPEED = 0.20  # m/s, Cartesian moves
@@ -289,14 +290,10 @@ class ExpertRunner:
     # -- segments ----------------------------------------------------------------------
     def planner(self):
         if self._planner is None:
-            from harness.planner import panda_planner
-
             self._planner = panda_planner()
         return self._planner
 
     def planned_poses(self, goal: np.ndarray, ignore=(), speed_scale: float = 1.0) -> list[np.ndarray]:
-        from harness.planner import plan_to_pose, plan_via_pose
-
         qpos = control.qpos(self.env)
         planner = self.planner()
         goal, posture = self.perturbed(goal, qpos, len(planner.move_group_joint_indices))
@@ -309,7 +306,7 @@ class ExpertRunner:
                     poses = plan_via_pose(planner, self.task, qpos, via, goal, self.dt, ignore=ignore)
                     self.detours["taken"] += 1
                     return poses
-                except ExpertFailure:
+                except PlanningFailure:
                     self.detours["blocked"] += 1  # this move keeps the planner's path
             return plan_to_pose(planner, self.task, qpos, goal, self.dt, ignore=ignore, posture=posture, kinds=self.plans)
         finally:
@@ -380,7 +377,7 @@ class ExpertRunner:
             for seg in plan:
                 self.run_segment(seg)
             self.hold(SETTLE_STEPS)
-        except ExpertFailure as e:
+        except (ExpertFailure, PlanningFailure) as e:
             reason, detail = e.reason, e.detail
         success_at_end = bool(self.task.is_success())
         self.success_once = self.success_once or success_at_end

@@ -18,6 +18,7 @@ import torch
 from mani_skill.utils.registration import register_env
 from scipy.spatial.transform import Rotation
 
+from harness.planner import reach_margin
 from tasks import build, expert
 from tasks.base import RigTask
 from tasks.registry import env_id
@@ -98,8 +99,6 @@ class PutBooksOnBookshelf(RigTask):
         return f"books on the top shelf: {placed} of the first {self.n_books}"
 
     def expert(self):
-        from harness.planner import reach_margin
-
         rolls = [FRONT_GRASP, FRONT_GRASP * Rotation.from_euler("z", np.pi)]
         for i in range(self.n_books):
             c = self._local(self.books[i])

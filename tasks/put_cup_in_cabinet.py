@@ -22,6 +22,7 @@ import torch
 from mani_skill.utils.registration import register_env
 from scipy.spatial.transform import Rotation
 
+from harness.planner import reach_margin
 from tasks import build, expert
 from tasks.base import RigTask
 from tasks.registry import env_id
@@ -163,8 +164,6 @@ class PutCupInCabinet(RigTask):
         yield expert.Line(to_world(handle + [-0.08, sign * self.SLIDE, 0.0]))
         cup = self._cup_local()
         grasp = np.array([cup[0] - 0.005, cup[1], self.CUP_GRASP_Z])
-        from harness.planner import reach_margin
-
         for pitch in CUP_GRASP_PITCHES:
             margin, best = max(((reach_margin(self, build.pose_to_world(self.frame, grasp, r)), r) for r in cup_grasps(pitch)),
                                key=lambda x: x[0])

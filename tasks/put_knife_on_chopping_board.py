@@ -36,6 +36,7 @@ import torch
 from mani_skill.utils.registration import register_env
 from scipy.spatial.transform import Rotation
 
+from harness.planner import reach_margin
 from tasks import build, expert
 from tasks.base import RigTask
 from tasks.registry import env_id
@@ -194,8 +195,6 @@ class PutKnifeOnChoppingBoard(RigTask):
         return np.concatenate([goal.p + [0.0, 0.0, lift], goal.q if goal.q[0] >= 0 else -goal.q])
 
     def expert(self):
-        from harness.planner import reach_margin
-
         tilted = self.block_pose * self.block_tilt  # the block's tilted frame
         handle = np.array([0.0, 0.0, 2 * self.BLOCK_HALF[2] + self.HANDLE_HALF[2]])  # its middle, in the block's frame
         up = handle + [0.0, 0.0, self.LIFT]

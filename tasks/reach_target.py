@@ -28,6 +28,7 @@ import torch
 from mani_skill.utils.registration import register_env
 from scipy.spatial.transform import Rotation
 
+from harness.planner import reach_margin
 from tasks import build, expert
 from tasks.base import RigTask
 from tasks.registry import env_id
@@ -124,8 +125,6 @@ class ReachTarget(RigTask):
         return Rotation.from_euler("z", yaw) * Rotation.from_euler("y", pitch_deg - 90.0, degrees=True) * TOP_DOWN
 
     def expert(self):
-        from harness.planner import reach_margin
-
         p = self.target_position()
         goals = [expert.with_rotation(p, self.hand_rotation(p, pitch)) for pitch in self.PITCHES_DEG]
         best = max(goals, key=lambda g: reach_margin(self, g))

@@ -24,6 +24,7 @@ import numpy as np
 import sapien
 from scipy.spatial.transform import Rotation
 
+from harness.planner import reach_margin
 from tasks import build
 
 WIDTH, DEPTH, HEIGHT = 0.29, 0.236, 0.494  # m, safe outside (y, x, z)
@@ -126,8 +127,6 @@ def grasp_pose(frame: sapien.Pose, centre, yaw: float, hand: Rotation = GRASP_RO
 def best_roll(task, holds) -> Rotation:
     """The hand roll (of the two equivalent ones) the arm reaches best at every hold, each
     (frame, stack centre in that frame, stack yaw): its worst joint-limit margin over them."""
-    from harness.planner import reach_margin
-
     def margin(r):
         return min(reach_margin(task, grasp_pose(frame, c, yaw, r)) for frame, c, yaw in holds)
 

@@ -18,6 +18,7 @@ import torch
 from mani_skill.utils.registration import register_env
 from scipy.spatial.transform import Rotation
 
+from harness.planner import reach_margin
 from tasks import build, expert
 from tasks.base import RigTask
 from tasks.registry import env_id
@@ -123,8 +124,6 @@ class TakeFrameOffHanger(RigTask):
         held = self.target_local + [0.0, sign * bar_y, 0.0]  # the bar over the target: the centre lands on it
         # The hand rolled either way holds the bar alike; take the roll whose grasp and
         # whose flipped pose over the target the arm both reaches best.
-        from harness.planner import reach_margin
-
         def margin(r):
             flat_r = Rotation.from_euler("y", np.pi / 2) * r
             return min(reach_margin(self, build.pose_to_world(self.frame, grasp, r)),
