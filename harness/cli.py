@@ -54,6 +54,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--pose-noise", type=float, nargs=2, default=(0.0, 0.0), metavar=("M", "DEG"),
                    help="DART-style: each planned move's goal displaced by Gaussian noise of this std (m per axis, "
                         "degrees of rotation); the expert's next segments correct it (default 0 0: off)")
+    p.add_argument("--keyframe-views", type=int, default=0, metavar="N",
+                   help="N extra observations per free keyframe (gripper open) of the arm set to a perturbed hand pose, "
+                        "labelled with that keyframe's next keypose (keypose samples only; default 0: off)")
+    p.add_argument("--view-noise", type=float, nargs=3, default=(0.01, 8.0, 0.3), metavar=("M", "DEG", "RAD"),
+                   help="the keyframe views' Gaussian noise: hand position (m per axis), hand rotation (degrees), "
+                        "IK start posture (rad per joint) (default 0.01 8 0.3)")
     _add_json(p)
     p = d.add_parser("inspect", help="episode key, keyframes, channels, and a contact-sheet PNG")
     p.add_argument("path")

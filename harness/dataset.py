@@ -31,7 +31,7 @@ def read_episode(path: str | Path) -> dict:
             messages = [(ch.topic, msg.log_time, msg.data) for _, ch, msg in reader.iter_messages(log_time_order=True)]
         except Exception as e:  # noqa: BLE001 - the mcap library raises many kinds
             raise EpisodeError(f"{path}: not a complete MCAP episode file ({type(e).__name__}: {e}); re-record it") from e
-    ep = {"path": str(path), "robot_state": [], "frames": {}, "macro_steps": []}
+    ep = {"path": str(path), "robot_state": [], "frames": {}, "macro_steps": [], "views": [], "view_frames": {}}
     for topic, log_ns, data in messages:
         try:
             msg = json.loads(data)
@@ -49,9 +49,12 @@ def read_episode(path: str | Path) -> dict:
             ep["end"] = msg
         elif topic == S.TOPIC_MACRO_STEP:
             ep["macro_steps"].append(msg)
-        elif topic.startswith("/camera/"):
-            _, _, cam, kind = topic.split("/")
-            ep["frames"].setdefault(log_ns, {}).setdefault(cam, {})[kind] = msg
+        elif topic == S.TOPIC_VIEW_STATE:
+            ep["views"].append(msg)
+        elif topic.startswith(S.CAMERA_PREFIX + "/") or topic.startswith(S.VIEW_PREFIX + "/"):
+            prefix, cam, kind = topic.rsplit("/", 2)
+            frames = ep["frames"] if prefix == S.CAMERA_PREFIX else ep["view_frames"]
+            frames.setdefault(log_ns, {}).setdefault(cam, {})[kind] = msg
     for required in ("key", "instruction", "keyframes", "end"):
         if required not in ep:
             raise EpisodeError(f"{path}: no {required} record; the file is incomplete, re-record it")
@@ -61,12 +64,13 @@ def read_episode(path: str | Path) -> dict:
     return ep
 
 
-def camera_arrays(path, ep, step: int) -> dict:
-    ns = S.step_ns(step, ep["key"]["control_freq"])
-    frame = ep["frames"].get(ns)
+def camera_arrays(path, ep, step: int, view: int | None = None) -> dict:
+    """The cameras' arrays of the observation at `step`, or of its keyframe view `view`."""
+    freq = ep["key"]["control_freq"]
+    frame = ep["frames"].get(S.step_ns(step, freq)) if view is None else ep["view_frames"].get(S.view_ns(step, view, freq))
     cams = ep["key"]["cameras"]
     if frame is None or any(c not in frame for c in cams):
-        raise EpisodeError(f"{path}: no camera frame at step {step}")
+        raise EpisodeError(f"{path}: no camera frame at step {step}" + ("" if view is None else f", view {view}"))
     images, depth, ks, c2w = [], [], [], []
     from scipy.spatial.transform import Rotation
 
@@ -91,7 +95,10 @@ def camera_arrays(path, ep, step: int) -> dict:
 def episode_samples(path: str | Path, segment_length: int = SEGMENT_LENGTH) -> list[dict]:
     """Training samples of one episode: for frame 0 and each keyframe k_i with a successor
     k_{i+1}: the observation at k_i, proprio at k_i, the target keypose at k_{i+1} and the
-    dense segment k_i..k_{i+1} resampled to `segment_length` rows of [xyz, wxyz, gripper]."""
+    dense segment k_i..k_{i+1} resampled to `segment_length` rows of [xyz, wxyz, gripper]
+    (`view` None); then one sample per keyframe view of k_i (`view` its index): that view's
+    observation and proprio, the same keypose, and the recorded segment, which a view's
+    sample does not train (`keypose_only`)."""
     ep = read_episode(path)
     tcp = np.asarray([m["tcp_pose"] for m in ep["robot_state"]], dtype=np.float64)
     grip = np.asarray([m["gripper_target"] for m in ep["robot_state"]], dtype=np.float64)
@@ -99,16 +106,16 @@ def episode_samples(path: str | Path, segment_length: int = SEGMENT_LENGTH) -> l
     feats = S.unb64(ep["instruction"]["token_features"], "<f4", (ep["instruction"]["tokens"], ep["instruction"]["features"]))
     samples = []
     for a, b in zip(bounds[:-1], bounds[1:]):
-        obs = camera_arrays(path, ep, a)
-        samples.append({
-            "episode": Path(path).name, "start": a, "end": b,
-            **obs,
-            "proprio": np.concatenate([tcp[a], [grip[a]]]),
-            "keypose": np.concatenate([tcp[b], [grip[b]]]),
-            "segment": resample_segment(tcp[a : b + 1], grip[a : b + 1], segment_length),
-            "instruction_tokens": feats.astype(np.float32),
-            "instruction_mask": np.asarray(ep["instruction"]["mask"], dtype=bool),
-        })
+        common = {"episode": Path(path).name, "start": a, "end": b,
+                  "keypose": np.concatenate([tcp[b], [grip[b]]]),
+                  "segment": resample_segment(tcp[a : b + 1], grip[a : b + 1], segment_length),
+                  "instruction_tokens": feats.astype(np.float32),
+                  "instruction_mask": np.asarray(ep["instruction"]["mask"], dtype=bool)}
+        samples.append({**common, **camera_arrays(path, ep, a), "proprio": np.concatenate([tcp[a], [grip[a]]]),
+                        "view": None, "keypose_only": False})
+        for v in sorted((v for v in ep["views"] if v["step"] == a), key=lambda v: v["view"]):
+            samples.append({**common, **camera_arrays(path, ep, a, v["view"]), "view": v["view"], "keypose_only": True,
+                            "proprio": np.concatenate([np.asarray(v["tcp_pose"], dtype=np.float64), [v["gripper_target"]]])})
     return samples
 
 

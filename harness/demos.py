@@ -18,6 +18,7 @@ import os
 import sys
 import time
 from pathlib import Path
+from typing import ClassVar
 
 import numpy as np
 
@@ -27,6 +28,7 @@ from tasks import registry, rig
 
 PARTIAL_SUFFIX = ".partial"
 DETOUR_STREAM = 7  # random stream of the detour side (apart from the task's own draws)
+VIEW_STREAM = 13  # random stream of the keyframe views' draws
 
 
 def episode_name(task: str, variation: int, seed: int) -> str:
@@ -73,11 +75,16 @@ class EpisodeWriter:
                               (S.TOPIC_TCP, "foxglove.PoseInFrame"), (S.TOPIC_KEYFRAMES, "chained_bench.Keyframes"),
                               (S.TOPIC_INSTRUCTION, "chained_bench.Instruction")]:
             self._channel(topic, schema)
-        for cam in cameras:
-            self._channel(S.topic_image(cam), "foxglove.RawImage")
-            self._channel(S.topic_depth(cam), "foxglove.RawImage")
-            self._channel(S.topic_calibration(cam), "foxglove.CameraCalibration")
-            self._channel(S.topic_camera_pose(cam), "foxglove.PoseInFrame")
+        self.cameras = tuple(cameras)
+        self.camera_channels(S.CAMERA_PREFIX)
+
+    def camera_channels(self, prefix: str):
+        """Register the image, depth, calibration and pose channels of every camera under `prefix`."""
+        for cam in self.cameras:
+            self._channel(S.topic_image(cam, prefix), "foxglove.RawImage")
+            self._channel(S.topic_depth(cam, prefix), "foxglove.RawImage")
+            self._channel(S.topic_calibration(cam, prefix), "foxglove.CameraCalibration")
+            self._channel(S.topic_camera_pose(cam, prefix), "foxglove.PoseInFrame")
 
     def _channel(self, topic, schema):
         self.channels[topic] = self.w.register_channel(topic, "json", self.schema_ids[schema])
@@ -91,7 +98,7 @@ class EpisodeWriter:
         self.w.finish()
 
 
-def _camera_messages(obs_arrays: dict, step: int, freq: float) -> list[tuple[str, dict]]:
+def _camera_messages(obs_arrays: dict, step: int, freq: float, prefix: str = S.CAMERA_PREFIX) -> list[tuple[str, dict]]:
     out = []
     st = S.stamp(step, freq)
     for i, cam in enumerate(obs_arrays["cameras"]):
@@ -99,20 +106,88 @@ def _camera_messages(obs_arrays: dict, step: int, freq: float) -> list[tuple[str
         depth = obs_arrays["depth"][i].astype("<f4")
         h, w = depth.shape
         k = obs_arrays["intrinsics"][i]
-        out.append((S.topic_image(cam), {"timestamp": st, "frame_id": cam, "width": w, "height": h, "encoding": "rgb8",
-                                         "step": 3 * w, "data": S.b64(img.astype(np.uint8))}))
-        out.append((S.topic_depth(cam), {"timestamp": st, "frame_id": cam, "width": w, "height": h, "encoding": "32FC1",
-                                         "step": 4 * w, "data": S.b64(depth)}))
+        out.append((S.topic_image(cam, prefix), {"timestamp": st, "frame_id": cam, "width": w, "height": h, "encoding": "rgb8",
+                                                 "step": 3 * w, "data": S.b64(img.astype(np.uint8))}))
+        out.append((S.topic_depth(cam, prefix), {"timestamp": st, "frame_id": cam, "width": w, "height": h, "encoding": "32FC1",
+                                                 "step": 4 * w, "data": S.b64(depth)}))
         p = np.zeros((3, 4))
         p[:, :3] = k
-        out.append((S.topic_calibration(cam), {"timestamp": st, "frame_id": cam, "width": w, "height": h,
-                                               "distortion_model": "plumb_bob", "D": [0.0] * 5, "K": k.reshape(-1).tolist(),
-                                               "R": np.eye(3).reshape(-1).tolist(), "P": p.reshape(-1).tolist()}))
+        out.append((S.topic_calibration(cam, prefix), {"timestamp": st, "frame_id": cam, "width": w, "height": h,
+                                                       "distortion_model": "plumb_bob", "D": [0.0] * 5, "K": k.reshape(-1).tolist(),
+                                                       "R": np.eye(3).reshape(-1).tolist(), "P": p.reshape(-1).tolist()}))
         c2w = obs_arrays["camera_to_world"][i]
         from scipy.spatial.transform import Rotation
 
         x, y, z, qw = Rotation.from_matrix(c2w[:3, :3]).as_quat()
-        out.append((S.topic_camera_pose(cam), S.pose_in_frame([*c2w[:3, 3], qw, x, y, z], "world", step, freq)))
+        out.append((S.topic_camera_pose(cam, prefix), S.pose_in_frame([*c2w[:3, 3], qw, x, y, z], "world", step, freq)))
+    return out
+
+
+@dataclasses.dataclass(frozen=True)
+class KeyframeViews:
+    """Extra observations of states off the demonstration, at its free keyframes: at each
+    sample start (frame 0 and every keyframe with a successor) where the gripper is open
+    (nothing held), the arm is set (not driven: no physics step, the scene is untouched) to
+    `count` hand poses displaced by Gaussian noise (`position_std` m per axis,
+    `rotation_std_deg` about a random axis), each reached by the inverse-kinematics solution
+    found from the arm joints plus `posture_std` rad of noise, collision-free against the
+    scene; each is rendered and labelled with that keyframe's own target, the next keypose.
+    So the keypose head sees the hand where closed loop leaves it (results/policy/learning_curves:
+    7-15 degrees and millimetres to centimetres off the demo) and the keypose to go back to.
+    Keypose samples only: the path from there was never executed, so the trajectory
+    denoiser does not train on them. The draws are a pure function of the episode seed."""
+
+    count: int = 0
+    position_std: float = 0.01
+    rotation_std_deg: float = 8.0
+    posture_std: float = 0.3
+    SETTINGS: ClassVar[tuple[str, ...]] = ("count", "position_std", "rotation_std_deg", "posture_std")
+    MAX_COUNT: ClassVar[int] = 32
+    ATTEMPTS: ClassVar[int] = 4  # draws per wanted view (a draw whose pose has no collision-free solution is dropped)
+
+    def __post_init__(self):
+        if not (isinstance(self.count, int) and 0 <= self.count <= self.MAX_COUNT):
+            raise ValueError(f"keyframe views: count {self.count!r} must be an integer in 0..{self.MAX_COUNT}")
+        for name, hi in (("position_std", 0.1), ("rotation_std_deg", 45.0), ("posture_std", 1.0)):
+            v = getattr(self, name)
+            if not (np.isfinite(v) and 0 <= v <= hi):
+                raise ValueError(f"keyframe views: {name}={v} must be in [0, {hi}]")
+
+    def settings(self) -> dict:
+        return {name: getattr(self, name) for name in self.SETTINGS}
+
+
+def render_keyframe_views(env, planner, views: KeyframeViews, rng) -> list[tuple[np.ndarray, np.ndarray, dict]]:
+    """(tcp_pose, qpos, observation) of up to `views.count` perturbed arm states around the
+    current (restored keyframe) state, KeyframeViews' draws from `rng`. Leaves the arm moved:
+    the caller restores the simulator state."""
+    import torch
+    from scipy.spatial.transform import Rotation
+
+    from harness import control
+    from harness.observation import rig_observation
+    from harness.planner import ik_near
+
+    u = env.unwrapped
+    tcp0, q0 = control.tcp_pose(env), control.qpos(env)
+    arm = len(planner.move_group_joint_indices)
+    out = []
+    for _ in range(views.count * views.ATTEMPTS):
+        if len(out) == views.count:
+            break
+        axis = rng.normal(size=3)
+        turn = Rotation.from_rotvec(axis / np.linalg.norm(axis) * np.deg2rad(rng.normal(0.0, views.rotation_std_deg)))
+        q = (turn * Rotation.from_quat(tcp0[[4, 5, 6, 3]])).as_quat()
+        goal = np.concatenate([tcp0[:3] + rng.normal(0.0, views.position_std, 3), q[[3, 0, 1, 2]]])
+        posture = q0.copy()
+        posture[:arm] += rng.normal(0.0, views.posture_std, arm)
+        solution = ik_near(planner, u, goal, posture)
+        if solution is None:
+            continue
+        qpos = q0.copy()
+        qpos[:arm] = solution[:arm]
+        u.agent.robot.set_qpos(torch.tensor(qpos[None], dtype=torch.float32))
+        out.append((control.tcp_pose(env), qpos, rig_observation(u.get_obs(), u.camera_names)))
     return out
 
 
@@ -122,8 +197,10 @@ def detour_side(seed: int) -> int:
 
 
 def record_episode(env, task: str, variation: int, seed: int, out_dir: Path, all_frames: bool, encoder,
-                   detour: float = 0.0, detour_sign: int | None = None, perturbation=None) -> RecordOutcome:
-    """`perturbation`: a tasks.expert.Perturbation whose draws are seeded here by the episode's seed."""
+                   detour: float = 0.0, detour_sign: int | None = None, perturbation=None,
+                   views: KeyframeViews | None = None) -> RecordOutcome:
+    """`perturbation`: a tasks.expert.Perturbation whose draws are seeded here by the episode's
+    seed; `views`: KeyframeViews to render at the free keyframes (None: none)."""
     from harness.observation import rig_observation
     from tasks.expert import ExpertRunner
 
@@ -145,17 +222,22 @@ def record_episode(env, task: str, variation: int, seed: int, out_dir: Path, all
     keyframes = extract_keyframes(tr["qvel"][:, :7], tr["gripper_target"])
     freq = float(u.control_freq)
     frames = range(len(states)) if all_frames else sorted({0} | {k.index for k in keyframes})
+    starts = [0] + [k.index for k in keyframes[:-1]]  # the sample starts
+    view_starts = {i for i in starts if tr["gripper_target"][i] > 0.5} if views is not None and views.count else set()
     final = out_dir / episode_name(task, variation, seed)
     partial = final.with_name(final.name + PARTIAL_SUFFIX)
     feats, mask = encoder.encode(u.instruction)
     with open(partial, "wb") as f:
         w = EpisodeWriter(f, u.camera_names)
+        if view_starts:
+            w.camera_channels(S.VIEW_PREFIX)
         w.add(S.TOPIC_EPISODE, {"format_version": S.FORMAT_VERSION, "task": task, "variation": variation, "seed": seed,
                                 "instruction": u.instruction, "control_freq": freq, "cameras": list(u.camera_names),
                                 "resolution": u.resolution,
                                 "detour": {"distance": detour, "sign": sign, **runner.detours} if detour else None,
                                 "perturbation": {**runner.perturbation.settings(), "moves": runner.perturbations}
-                                if runner.perturbation else None}, 0)
+                                if runner.perturbation else None,
+                                "keyframe_views": views.settings() if view_starts else None}, 0)
         w.add(S.TOPIC_INSTRUCTION, {"text": u.instruction, "encoder": encoder.name, "tokens": int(feats.shape[0]),
                                     "features": int(feats.shape[1]), "token_features": S.b64(feats.astype("<f4")),
                                     "mask": [bool(m) for m in mask]}, 0)
@@ -167,11 +249,19 @@ def record_episode(env, task: str, variation: int, seed: int, out_dir: Path, all
                                         "qvel": tr["qvel"][i].tolist(), "action": tr["action"][i].tolist()}, ns)
             w.add(S.TOPIC_TCP, S.pose_in_frame(tr["tcp_pose"][i], "world", i, freq), ns)
         u.skip_observation = False
+        view_rng = np.random.default_rng([seed, VIEW_STREAM])
         for i in frames:
             u.set_state(states[i])
             o = rig_observation(u.get_obs(), u.camera_names)
             for topic, msg in _camera_messages(o, i, freq):
                 w.add(topic, msg, S.step_ns(i, freq))
+            if i in view_starts:
+                for j, (tcp, qpos, vo) in enumerate(render_keyframe_views(env, runner.planner(), views, view_rng)):
+                    ns = S.view_ns(i, j, freq)
+                    w.add(S.TOPIC_VIEW_STATE, {"step": i, "view": j, "tcp_pose": tcp.tolist(), "qpos": qpos.tolist(),
+                                               "gripper_target": float(tr["gripper_target"][i])}, ns)
+                    for topic, msg in _camera_messages(vo, i, freq, S.VIEW_PREFIX):
+                        w.add(topic, msg, ns)
         u.skip_observation = True
         w.add(S.TOPIC_END, {"control_steps": result.control_steps, "success": True,
                             "expert_seconds": round(result.seconds, 3)}, S.step_ns(len(tr["tcp_pose"]) - 1, freq))
@@ -182,7 +272,7 @@ def record_episode(env, task: str, variation: int, seed: int, out_dir: Path, all
     return RecordOutcome(seed, variation, "recorded", str(final), seconds=time.perf_counter() - t0)
 
 
-def _record_shard(task, jobs, out_dir, all_frames, resolution, detour=0.0, detour_sign=None, perturbation=None):
+def _record_shard(task, jobs, out_dir, all_frames, resolution, detour=0.0, detour_sign=None, perturbation=None, views=None):
     from harness.text import TextEncoder
 
     env, _ = registry.make_env(task, obs_mode="rgb+depth+segmentation", resolution=resolution)
@@ -191,7 +281,7 @@ def _record_shard(task, jobs, out_dir, all_frames, resolution, detour=0.0, detou
     try:
         for variation, seed in jobs:
             outcomes.append(record_episode(env, task, variation, seed, Path(out_dir), all_frames, encoder, detour, detour_sign,
-                                           perturbation))
+                                           perturbation, views))
             yield outcomes[-1]
     finally:
         env.close()
@@ -201,31 +291,40 @@ def _shard_worker(args):
     return [dataclasses.asdict(o) for o in _record_shard(*args)]
 
 
-def recorded_perturbation(path: Path) -> dict | None:
-    """The perturbation settings an episode file was recorded with (None: a plain demo)."""
+def recorded_settings(path: Path) -> dict:
+    """The data settings an episode file was recorded with: {"perturbation": its
+    Perturbation settings or None, "keyframe_views": its KeyframeViews settings or None}."""
     from mcap.reader import make_reader
+
+    from tasks.expert import Perturbation
 
     with open(path, "rb") as f:
         for _, _, msg in make_reader(f).iter_messages(topics=[S.TOPIC_EPISODE]):
-            from tasks.expert import Perturbation
-
-            pert = json.loads(msg.data).get("perturbation")
-            return None if pert is None else {k: pert[k] for k in Perturbation.SETTINGS}
-    return None
+            key = json.loads(msg.data)
+            pert, views = key.get("perturbation"), key.get("keyframe_views")
+            return {"perturbation": None if pert is None else {k: pert[k] for k in Perturbation.SETTINGS},
+                    "keyframe_views": views}
+    return {"perturbation": None, "keyframe_views": None}
 
 
 def record(task: str, episodes: int, out_dir: Path, seed_start: int | None = None, workers: int = 1,
            all_frames: bool = False, resolution: int | None = None, progress: bool = True,
-           detour: float = 0.0, detour_sign: int | None = None, perturbation=None) -> list[RecordOutcome]:
+           detour: float = 0.0, detour_sign: int | None = None, perturbation=None,
+           views: KeyframeViews | None = None) -> list[RecordOutcome]:
     """Record `episodes` successful-or-not expert attempts on consecutive seeds; failed
     attempts are reported, not written. Complete files already present are skipped.
     `detour` > 0 records two-mode demonstrations (ExpertRunner's detour; the side from
     `detour_sign`, or drawn from each seed when None). `perturbation` (tasks.expert.Perturbation,
     its seed ignored: each episode's draws are seeded by the episode's seed) records
-    DART-style perturbed demonstrations; None or one with every setting 0: plain demos."""
+    DART-style perturbed demonstrations; None or one with every setting 0: plain demos.
+    `views` (KeyframeViews) adds perturbed observations at the free keyframes. A folder holds
+    one setting of both: recording other settings into it is refused."""
     if perturbation is not None and not perturbation.active:
         perturbation = None
-    wanted = None if perturbation is None else perturbation.settings()
+    if views is not None and not views.count:
+        views = None
+    wanted = {"perturbation": None if perturbation is None else perturbation.settings(),
+              "keyframe_views": None if views is None else views.settings()}
     cls = registry.task_class(task)
     seed_start = registry.TRAIN_SEED_START if seed_start is None else seed_start
     resolution = resolution or rig.RESOLUTIONS["cpu"]
@@ -237,10 +336,11 @@ def record(task: str, episodes: int, out_dir: Path, seed_start: int | None = Non
         seed, variation = seed_start + ep, ep % len(cls.VARIATIONS)
         path = out_dir / episode_name(task, variation, seed)
         if path.exists() and is_complete(path):
-            found = recorded_perturbation(path)
+            found = recorded_settings(path)
             if found != wanted:
-                raise ValueError(f"{path} was recorded with perturbation {found}, not {wanted}: "
-                                 "record these settings into another folder")
+                diff = [k for k in wanted if found[k] != wanted[k]]
+                raise ValueError(f"{path} was recorded with {', '.join(f'{k} {found[k]}' for k in diff)}, not "
+                                 f"{', '.join(f'{k} {wanted[k]}' for k in diff)}: record these settings into another folder")
             outcomes.append(RecordOutcome(seed, variation, "skipped", str(path)))
         else:
             todo.append((variation, seed))
@@ -248,7 +348,7 @@ def record(task: str, episodes: int, out_dir: Path, seed_start: int | None = Non
 
     bar = tqdm(total=episodes, initial=len(outcomes), desc=f"record {task}", unit="ep", disable=not progress, file=sys.stderr)
     if workers <= 1 or len(todo) <= 1:
-        for o in _record_shard(task, todo, out_dir, all_frames, resolution, detour, detour_sign, perturbation):
+        for o in _record_shard(task, todo, out_dir, all_frames, resolution, detour, detour_sign, perturbation, views):
             outcomes.append(o)
             bar.update(1)
     else:
@@ -256,7 +356,8 @@ def record(task: str, episodes: int, out_dir: Path, seed_start: int | None = Non
 
         shards = [todo[i::workers] for i in range(workers)]
         with mp.get_context("spawn").Pool(workers) as pool:
-            for shard in pool.imap_unordered(_shard_worker, [(task, s, str(out_dir), all_frames, resolution, detour, detour_sign, perturbation)
+            for shard in pool.imap_unordered(_shard_worker, [(task, s, str(out_dir), all_frames, resolution, detour, detour_sign, perturbation,
+                                                               views)
                                                               for s in shards if s]):
                 for o in shard:
                     outcomes.append(RecordOutcome(**o))

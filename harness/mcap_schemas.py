@@ -56,6 +56,13 @@ SCHEMAS = {
         "properties": {"indices": {"type": "array", "items": {"type": "integer"}},
                        "reasons": {"type": "array", "items": {"type": "string"}}},
     },
+    "chained_bench.KeyframeView": {
+        "type": "object",
+        "properties": {"step": {"type": "integer"}, "view": {"type": "integer"}, "tcp_pose": _NUMBERS, "qpos": _NUMBERS,
+                       "gripper_target": {"type": "number"}},
+        "description": "a perturbed arm state rendered at keyframe `step` (harness demos record --keyframe-views); "
+                       "its images are on /keyframe_view/<camera>/..., logged at the keyframe's time + view + 1 ns",
+    },
     "chained_bench.Instruction": {
         "type": "object",
         "properties": {"text": {"type": "string"}, "encoder": {"type": "string"}, "tokens": {"type": "integer"},
@@ -90,27 +97,38 @@ TOPIC_TCP = "/tcp"
 TOPIC_KEYFRAMES = "/keyframes"
 TOPIC_INSTRUCTION = "/instruction"
 TOPIC_END = "/episode_end"
+TOPIC_VIEW_STATE = "/keyframe_view/state"
 TOPIC_MACRO_STEP = "/policy/macro_step"
 TOPIC_MARKERS = "/policy/markers"
 # the schema of each topic an episode writer registers when its first message comes
-TOPIC_SCHEMAS = {TOPIC_END: "chained_bench.EpisodeEnd", TOPIC_MACRO_STEP: "chained_bench.MacroStep",
+TOPIC_SCHEMAS = {TOPIC_END: "chained_bench.EpisodeEnd", TOPIC_VIEW_STATE: "chained_bench.KeyframeView", TOPIC_MACRO_STEP: "chained_bench.MacroStep",
                  TOPIC_MARKERS: "foxglove.SceneUpdate"}
 
 
-def topic_image(camera: str) -> str:
-    return f"/camera/{camera}/image"
+CAMERA_PREFIX = "/camera"  # the recorded observation's cameras: /camera/<camera>/<kind>
+VIEW_PREFIX = "/keyframe_view"  # a keyframe view's cameras: /keyframe_view/<camera>/<kind>
 
 
-def topic_depth(camera: str) -> str:
-    return f"/camera/{camera}/depth"
+def topic_image(camera: str, prefix: str = CAMERA_PREFIX) -> str:
+    return f"{prefix}/{camera}/image"
 
 
-def topic_calibration(camera: str) -> str:
-    return f"/camera/{camera}/calibration"
+def topic_depth(camera: str, prefix: str = CAMERA_PREFIX) -> str:
+    return f"{prefix}/{camera}/depth"
 
 
-def topic_camera_pose(camera: str) -> str:
-    return f"/camera/{camera}/pose"
+def topic_calibration(camera: str, prefix: str = CAMERA_PREFIX) -> str:
+    return f"{prefix}/{camera}/calibration"
+
+
+def topic_camera_pose(camera: str, prefix: str = CAMERA_PREFIX) -> str:
+    return f"{prefix}/{camera}/pose"
+
+
+def view_ns(step: int, view: int, control_freq: float) -> int:
+    """The log time of keyframe view `view` (0-based) of the keyframe at `step`: just after
+    the keyframe's own observation (views are far fewer than the nanoseconds of a step)."""
+    return step_ns(step, control_freq) + view + 1
 
 
 def stamp(step: int, control_freq: float) -> dict:

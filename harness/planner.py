@@ -158,6 +158,15 @@ def _ranked_solutions(planner, root, pose_world, qpos):
     return sorted(solutions, key=score, reverse=True)
 
 
+def ik_near(planner, task, pose_world, posture):
+    """A joint configuration of the arm (and fingers, as `posture`) reaching the TCP pose
+    `pose_world`, found by CLIK from `posture` (so the one nearest that posture, roughly),
+    collision-free against the scene; None when that search finds none within 2 mm."""
+    root = _prepare(planner, task)
+    _, solutions = solve_ik(planner, _in_base(root, pose_world), posture, n_starts=1, threshold=2e-3)
+    return solutions[0] if solutions else None
+
+
 def _tcp_poses(planner, root, qpos, positions, goal_world):
     """World TCP poses (xyz + wxyz, w >= 0) of a joint path by forward kinematics, the last
     replaced by the requested goal (FK of the last joint state is within IK tolerance)."""

@@ -142,7 +142,11 @@ def open_loop_summary(checkpoint: str, demos: list[str], ghost_points=None) -> t
     import chained_policy as cp
 
     raw = cp.open_loop_errors(checkpoint, demos, ghost_points=ghost_points)
-    s = error_summary(raw["keypose"])
+    recorded = [e for e in raw["keypose"] if e["view"] is None]
+    views = [e for e in raw["keypose"] if e["view"] is not None]
+    s = error_summary(recorded)
+    if views:  # keyframe views (perturbed states, harness demos record --keyframe-views): robustness, apart
+        s["keyframe_views"] = error_summary(views)
     if raw["segment"] is not None:
         s.update(segment_summary(raw["segment"]))
     return s, raw
@@ -152,6 +156,11 @@ def describe_open_loop(s: dict) -> str:
     text = (f"{s['samples']} keyposes of {s['episodes']} episodes: position error median {s['position_error_cm_median']:.2f} cm, "
             f"p90 {s['position_error_cm_p90']:.2f} cm; rotation median {s['rotation_error_deg_median']:.1f} deg; "
             f"gripper accuracy {s['gripper_accuracy']:.2f}")
+    if "keyframe_views" in s:
+        v = s["keyframe_views"]
+        text += (f"\nkeyframe views ({v['samples']} perturbed states): position error median {v['position_error_cm_median']:.2f} cm, "
+                 f"p90 {v['position_error_cm_p90']:.2f} cm; rotation median {v['rotation_error_deg_median']:.1f} deg; "
+                 f"gripper accuracy {v['gripper_accuracy']:.2f}")
     if "segment_to_nearest_demo_cm_mean" in s:
         text += (f"\nsegments: end to keypose median {s['segment_end_to_keypose_cm_median']:.2f} cm (p90 "
                  f"{s['segment_end_to_keypose_cm_p90']:.2f}); mean distance to the nearest demo segment "

@@ -38,6 +38,8 @@ class DemoIndex:
         self.samples, self.episodes = [], {}
         for folder in folders:
             for s in cp.read_dataset(str(folder)):
+                if s["view"] is not None:
+                    continue  # a keyframe view (a perturbed state), not what the demo recorded
                 m = _EPISODE.search(Path(s["episode"]).name)
                 self.samples.append(s)
                 if m:

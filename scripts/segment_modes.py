@@ -48,7 +48,7 @@ def main() -> None:
         recorded = read_episode(sorted(Path(folder).glob("*.mcap"))[0])["key"]["cameras"]
         idx = [recorded.index(c) for c in policy.cameras]  # the policy's cameras, in its order
         for s in folder_samples(folder):
-            if s["start"] != 0:
+            if s["start"] != 0 or s["view"] is not None:  # the first segment as recorded
                 continue
             demo_bows.append(bow(s["segment"]))
             obs = {k: s[k][idx] if k in ("images", "depth", "intrinsics", "camera_to_world") else s[k]

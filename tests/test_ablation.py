@@ -134,7 +134,7 @@ def test_demos_recorded_with_other_perturbation_settings_are_refused(tmp_path):
 
     r = _harness("demos", "record", "--task", "close_door", "--episodes", "1", "--out", str(tmp_path), "--resolution", "32", "--json")
     assert r.returncode == 0, r.stderr[-2000:]
-    assert demos.recorded_perturbation(next(tmp_path.glob("*.mcap"))) is None
+    assert demos.recorded_settings(next(tmp_path.glob("*.mcap")))["perturbation"] is None
     with pytest.raises(ValueError, match="recorded with perturbation None"):
         demos.record("close_door", 1, tmp_path, perturbation=Perturbation(posture_std=0.2), progress=False)
     r = _harness("demos", "record", "--task", "close_door", "--episodes", "1", "--out", str(tmp_path), "--posture-noise", "0.2")

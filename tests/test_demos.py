@@ -194,3 +194,52 @@ def test_detour_side_is_a_pure_function_of_the_seed():
     sides = [detour_side(s) for s in range(200)]
     assert sides == [detour_side(s) for s in range(200)]
     assert 70 < sides.count(1) < 130  # both modes, about evenly
+
+
+@pytest.mark.render
+def test_keyframe_views_add_perturbed_keypose_samples_at_the_free_keyframes(tmp_path):
+    """`--keyframe-views N`: at each sample start with the gripper open, N extra observations
+    of the arm set to a perturbed hand pose, labelled with the same next keypose and trained
+    as keypose samples only; Rust and Python read them alike; the draws are a pure function
+    of the seed; a folder keeps one setting; and they train."""
+    folders = [tmp_path / "v", tmp_path / "v_again"]
+    for folder in folders:
+        r = run("demos", "record", "--task", TASK, "--episodes", "1", "--out", str(folder), "--keyframe-views", "2", "--json")
+        assert r.returncode == 0 and json.loads(r.stdout)["recorded"] == 1, r.stderr[-3000:]
+    rust, python = cp.read_dataset(str(folders[0])), folder_samples(folders[0])
+    assert len(rust) == len(python)
+    for a, b in zip(rust, python):
+        assert (a["start"], a["view"], a["keypose_only"]) == (b["start"], b["view"], b["keypose_only"])
+        for k in ("images", "depth", "camera_to_world", "proprio", "keypose"):
+            np.testing.assert_allclose(np.asarray(a[k], dtype=float), np.asarray(b[k], dtype=float), atol=1e-9, err_msg=k)
+    recorded = {s["start"]: s for s in rust if s["view"] is None}
+    views = [s for s in rust if s["view"] is not None]
+    open_starts = [a for a, s in recorded.items() if s["proprio"][7] > 0.5]
+    assert len(open_starts) >= 2 and len(open_starts) < len(recorded)  # close_door closes the gripper on the handle
+    assert sorted({v["start"] for v in views}) == sorted(open_starts)
+    for v in views:
+        s = recorded[v["start"]]
+        assert v["keypose_only"] and not s["keypose_only"] and v["view"] in (0, 1)
+        np.testing.assert_array_equal(v["keypose"], s["keypose"])  # the same target: the way back
+        moved = np.linalg.norm(v["proprio"][:3] - s["proprio"][:3])
+        assert 0 < moved < 0.1 and v["proprio"][7] == s["proprio"][7]
+        assert np.abs(v["images"].astype(int) - s["images"]).mean() > 0.1  # the arm is seen elsewhere
+    again = [s for s in cp.read_dataset(str(folders[1])) if s["view"] is not None]
+    assert [v["proprio"].tolist() for v in again] == [v["proprio"].tolist() for v in views]
+    r = run("demos", "record", "--task", TASK, "--episodes", "1", "--out", str(folders[0]))
+    assert r.returncode == 2 and "keyframe_views" in r.stderr and "another folder" in r.stderr, r.stderr[-2000:]
+    r = run("train", "--task", TASK, "--method", "chained_diffuser", "--preset", "smoke", "--demos", str(folders[0]),
+            "--valid-demos", str(folders[0]), "--steps", "3", "--out", str(tmp_path / "ckpt"), "--json")
+    assert r.returncode == 0, r.stderr[-3000:]
+    s = json.loads(r.stdout)
+    assert s["samples"] == len(rust) and s["validation"]["samples"] == len(recorded)
+    assert s["validation"]["keyframe_views"]["samples"] == len(views)
+    assert all(np.isfinite(v) for v in s["last_losses"].values())
+
+
+@pytest.mark.parametrize("settings", [{"count": -1}, {"count": 33}, {"position_std": 0.5}, {"rotation_std_deg": float("nan")}])
+def test_keyframe_views_refuse_bad_settings(settings):
+    from harness.demos import KeyframeViews
+
+    with pytest.raises(ValueError, match="keyframe views"):
+        KeyframeViews(**{"count": 2, **settings})

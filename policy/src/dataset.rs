@@ -18,6 +18,9 @@ const TOPIC_ROBOT_STATE: &str = "/robot_state";
 const TOPIC_KEYFRAMES: &str = "/keyframes";
 const TOPIC_INSTRUCTION: &str = "/instruction";
 const TOPIC_END: &str = "/episode_end";
+const TOPIC_VIEW_STATE: &str = "/keyframe_view/state";
+const CAMERA_GROUP: &str = "camera";
+const VIEW_GROUP: &str = "keyframe_view";
 
 #[derive(Debug, thiserror::Error)]
 pub enum DatasetError {
@@ -45,6 +48,15 @@ struct EpisodeKey {
 #[derive(Deserialize)]
 struct RobotState {
     step: usize,
+    tcp_pose: Vec<f64>,
+    gripper_target: f64,
+}
+
+/// A perturbed arm state rendered at a keyframe (`harness demos record --keyframe-views`).
+#[derive(Deserialize)]
+struct ViewState {
+    step: usize,
+    view: usize,
     tcp_pose: Vec<f64>,
     gripper_target: f64,
 }
@@ -125,6 +137,9 @@ pub struct Episode {
     pub instruction_mask: Vec<bool>,
     control_freq: f64,
     frames: BTreeMap<u64, BTreeMap<String, CameraFrame>>,
+    /// Keyframe views (sorted by step, then view) and their camera frames, keyed by log time.
+    views: Vec<ViewState>,
+    view_frames: BTreeMap<u64, BTreeMap<String, CameraFrame>>,
 }
 
 /// One training sample; arrays are row-major.
@@ -147,10 +162,20 @@ pub struct Sample {
     pub instruction_tokens: Vec<f32>,
     pub instruction_shape: (usize, usize),
     pub instruction_mask: Vec<bool>,
+    /// None: the recorded observation at `start`; Some(j): keyframe view j of it (a perturbed
+    /// arm state with the same target keypose).
+    pub view: Option<usize>,
+    /// Train the keypose head only: a view's segment is the recorded one, never executed from its state.
+    pub keypose_only: bool,
 }
 
 fn step_ns(step: usize, freq: f64) -> u64 {
     (step as f64 * 1e9 / freq).round() as u64
+}
+
+/// The log time of keyframe view `view` of the keyframe at `step` (harness/mcap_schemas.py, view_ns).
+fn view_ns(step: usize, view: usize, freq: f64) -> u64 {
+    step_ns(step, freq) + view as u64 + 1
 }
 
 fn decode_b64(path: &Path, what: &str, text: &str) -> Result<Vec<u8>, DatasetError> {
@@ -186,6 +211,8 @@ pub fn read_episode_bytes(path: &Path, buf: &[u8]) -> Result<Episode, DatasetErr
     let mut instruction: Option<Instruction> = None;
     let mut ended = false;
     let mut frames: BTreeMap<u64, BTreeMap<String, CameraFrame>> = BTreeMap::new();
+    let mut views: Vec<ViewState> = Vec::new();
+    let mut view_frames: BTreeMap<u64, BTreeMap<String, CameraFrame>> = BTreeMap::new();
     let mut chunks = summary.chunk_indexes.clone();
     chunks.sort_by_key(|c| c.chunk_start_offset);
     for chunk in &chunks {
@@ -205,13 +232,17 @@ pub fn read_episode_bytes(path: &Path, buf: &[u8]) -> Result<Episode, DatasetErr
                 TOPIC_KEYFRAMES => keyframes = Some(parse(path, offset, topic, &m.data)?),
                 TOPIC_INSTRUCTION => instruction = Some(parse(path, offset, topic, &m.data)?),
                 TOPIC_END => ended = true,
-                t if t.starts_with("/camera/") => {
+                TOPIC_VIEW_STATE => views.push(parse(path, offset, topic, &m.data)?),
+                t => {
+                    // /camera/<camera>/<kind> (the recorded observation) or /keyframe_view/<camera>/<kind>
                     let parts: Vec<&str> = t.split('/').collect();
-                    if parts.len() != 4 {
-                        continue;
-                    }
-                    let frame = frames.entry(m.log_time).or_default().entry(parts[2].to_string()).or_default();
-                    match parts[3] {
+                    let (store, camera, kind) = match parts.as_slice() {
+                        ["", CAMERA_GROUP, camera, kind] => (&mut frames, camera, kind),
+                        ["", VIEW_GROUP, camera, kind] => (&mut view_frames, camera, kind),
+                        _ => continue,
+                    };
+                    let frame = store.entry(m.log_time).or_default().entry(camera.to_string()).or_default();
+                    match *kind {
                         "image" => frame.image = Some(parse(path, offset, topic, &m.data)?),
                         "depth" => frame.depth = Some(parse(path, offset, topic, &m.data)?),
                         "calibration" => frame.calibration = Some(parse(path, offset, topic, &m.data)?),
@@ -219,7 +250,6 @@ pub fn read_episode_bytes(path: &Path, buf: &[u8]) -> Result<Episode, DatasetErr
                         _ => {}
                     }
                 }
-                _ => {}
             }
         }
     }
@@ -249,6 +279,15 @@ pub fn read_episode_bytes(path: &Path, buf: &[u8]) -> Result<Episode, DatasetErr
         }
         last = k;
     }
+    for v in &views {
+        if v.step >= n || v.tcp_pose.len() != 7 || v.tcp_pose.iter().any(|x| !x.is_finite()) || !v.gripper_target.is_finite() {
+            return Err(invalid(&format!("keyframe view {} of step {}: a step beyond the episode or a tcp_pose that is not 7 finite values", v.view, v.step)));
+        }
+    }
+    views.sort_by_key(|v| (v.step, v.view));
+    if views.windows(2).any(|w| (w[0].step, w[0].view) == (w[1].step, w[1].view)) {
+        return Err(invalid("two keyframe views with the same step and view index"));
+    }
     let raw = decode_b64(path, "instruction token_features", &instruction.token_features)?;
     if raw.len() != 4 * instruction.tokens * instruction.features || instruction.mask.len() != instruction.tokens {
         return Err(invalid("instruction: token_features or mask do not match tokens x features"));
@@ -268,6 +307,8 @@ pub fn read_episode_bytes(path: &Path, buf: &[u8]) -> Result<Episode, DatasetErr
         instruction_mask: instruction.mask,
         control_freq: key.control_freq,
         frames,
+        views,
+        view_frames,
     })
 }
 
@@ -400,12 +441,14 @@ pub fn resample_segment(poses: &[[f64; 7]], gripper: &[f64], length: usize) -> V
 }
 
 impl Episode {
-    fn camera_arrays(&self, step: usize) -> Result<(usize, usize, Vec<u8>, Vec<f32>, Vec<f64>, Vec<f64>), DatasetError> {
+    /// The cameras' arrays of the observation at `step` (view None) or of its keyframe view.
+    fn camera_arrays(&self, step: usize, view: Option<usize>) -> Result<(usize, usize, Vec<u8>, Vec<f32>, Vec<f64>, Vec<f64>), DatasetError> {
         let invalid = |what: String| DatasetError::Invalid { path: self.path.clone(), what };
-        let frame = self
-            .frames
-            .get(&step_ns(step, self.control_freq))
-            .ok_or_else(|| invalid(format!("no camera frame at step {step}")))?;
+        let frame = match view {
+            None => self.frames.get(&step_ns(step, self.control_freq)),
+            Some(j) => self.view_frames.get(&view_ns(step, j, self.control_freq)),
+        }
+        .ok_or_else(|| invalid(format!("no camera frame at step {step}{}", view.map_or(String::new(), |j| format!(", view {j}")))))?;
         let (mut images, mut depth, mut ks, mut c2w) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
         let (mut h, mut w) = (0, 0);
         for cam in &self.cameras {
@@ -444,7 +487,8 @@ impl Episode {
         Ok((h, w, images, depth, ks, c2w))
     }
 
-    /// Training samples of this episode (frame 0 and every keyframe with a successor).
+    /// Training samples of this episode (frame 0 and every keyframe with a successor), each
+    /// followed by one sample per keyframe view of its start (keypose only).
     pub fn samples(&self, segment_length: usize) -> Result<Vec<Sample>, DatasetError> {
         let mut bounds = vec![0usize];
         bounds.extend(&self.keyframes);
@@ -452,29 +496,39 @@ impl Episode {
         let mut out = Vec::new();
         for pair in bounds.windows(2) {
             let (a, b) = (pair[0], pair[1]);
-            let (height, width, images, depth, intrinsics, camera_to_world) = self.camera_arrays(a)?;
             let pose8 = |i: usize| {
                 let p = self.tcp_pose[i];
                 [p[0], p[1], p[2], p[3], p[4], p[5], p[6], self.gripper_target[i]]
             };
-            out.push(Sample {
-                episode: name.clone(),
-                cameras: self.cameras.clone(),
-                start: a,
-                end: b,
-                height,
-                width,
-                images,
-                depth,
-                intrinsics,
-                camera_to_world,
-                proprio: pose8(a),
-                keypose: pose8(b),
-                segment: resample_segment(&self.tcp_pose[a..=b], &self.gripper_target[a..=b], segment_length),
-                instruction_tokens: self.instruction_tokens.clone(),
-                instruction_shape: self.instruction_shape,
-                instruction_mask: self.instruction_mask.clone(),
-            });
+            let segment = resample_segment(&self.tcp_pose[a..=b], &self.gripper_target[a..=b], segment_length);
+            let views = self.views.iter().filter(|v| v.step == a);
+            let starts = std::iter::once((None, pose8(a))).chain(views.map(|v| {
+                let p = &v.tcp_pose;
+                (Some(v.view), [p[0], p[1], p[2], p[3], p[4], p[5], p[6], v.gripper_target])
+            }));
+            for (view, proprio) in starts {
+                let (height, width, images, depth, intrinsics, camera_to_world) = self.camera_arrays(a, view)?;
+                out.push(Sample {
+                    episode: name.clone(),
+                    cameras: self.cameras.clone(),
+                    start: a,
+                    end: b,
+                    height,
+                    width,
+                    images,
+                    depth,
+                    intrinsics,
+                    camera_to_world,
+                    proprio,
+                    keypose: pose8(b),
+                    segment: segment.clone(),
+                    instruction_tokens: self.instruction_tokens.clone(),
+                    instruction_shape: self.instruction_shape,
+                    instruction_mask: self.instruction_mask.clone(),
+                    view,
+                    keypose_only: view.is_some(),
+                });
+            }
         }
         Ok(out)
     }

@@ -271,9 +271,11 @@ impl Denoiser {
     }
 
     /// Training loss of a batch of target segments (B, S, 8): the diffusion noise MSE (or,
-    /// for the regression baseline, the one-pass MSE to the segment) + gripper BCE. With
-    /// `inpaint_endpoints` the segment's own ends are held in the input, as in sampling.
-    pub fn loss(&self, rng: &mut Rng, ctx: &DiffusionContext, segment: &Tensor, ws: &Workspace, regression: bool) -> (Tensor, Tensor) {
+    /// for the regression baseline, the one-pass MSE to the segment) + gripper BCE, averaged
+    /// over the samples of weight 1 in `weights` (B,) (0: a keypose-only sample, whose
+    /// segment does not count; a batch of none gives 0). With `inpaint_endpoints` the
+    /// segment's own ends are held in the input, as in sampling.
+    pub fn loss(&self, rng: &mut Rng, ctx: &DiffusionContext, segment: &Tensor, weights: &Tensor, ws: &Workspace, regression: bool) -> (Tensor, Tensor) {
         let (x0, grip) = segment_to_x0(segment, ws);
         let (b, s) = (x0.size()[0], x0.size()[1]);
         let dev = x0.device();
@@ -293,9 +295,13 @@ impl Denoiser {
         };
         let out = self.forward(ctx, &input, &self.steps_tensor(&t, dev), ws);
         let mask = known.loss_mask(s, dev);
-        let counted = mask.sum(Kind::Float) * (b * POSE_CHANNELS) as f64;
-        let mse = ((out.narrow(2, 0, POSE_CHANNELS) - target).square() * &mask).sum(Kind::Float) / counted;
-        let gripper = out.select(2, POSE_CHANNELS).binary_cross_entropy_with_logits::<Tensor>(&grip, None, None, tch::Reduction::Mean);
+        let w = weights.to_kind(Kind::Float).view([b, 1, 1]);
+        let samples = w.sum(Kind::Float).clamp_min(1.0);
+        let counted = mask.sum(Kind::Float) * &samples * POSE_CHANNELS as f64;
+        let mse = ((out.narrow(2, 0, POSE_CHANNELS) - target).square() * &mask * &w).sum(Kind::Float) / counted;
+        let per_waypoint = w.view([b, 1]).expand([b, s], false);
+        let gripper = out.select(2, POSE_CHANNELS).binary_cross_entropy_with_logits::<&Tensor>(&grip, Some(&per_waypoint), None, tch::Reduction::Sum)
+            / (&samples * s as f64);
         (mse, gripper)
     }
 

@@ -360,6 +360,8 @@ impl Policy {
 pub struct KeyposeError {
     pub episode: String,
     pub start: usize,
+    /// The sample's keyframe view (None: the recorded observation).
+    pub view: Option<usize>,
     pub position_error_m: f64,
     pub rotation_error_deg: f64,
     pub gripper_correct: bool,
@@ -382,6 +384,7 @@ fn keypose_error(a: &KeyposeAction, s: &Sample) -> KeyposeError {
     KeyposeError {
         episode: s.episode.clone(),
         start: s.start,
+        view: s.view,
         position_error_m: (0..3).map(|i| (a.position[i] - k[i]).powi(2)).sum::<f64>().sqrt(),
         rotation_error_deg: (2.0 * dot.acos()).to_degrees(),
         gripper_correct: (a.gripper > 0.5) == (k[7] > 0.5),
@@ -421,15 +424,16 @@ fn segment_error(a: &KeyposeAction, s: &Sample, samples: &[Sample], has_keypose_
 }
 
 /// Open-loop errors of a policy on every sample, from one prediction pass: keypose errors,
-/// and segment errors for methods with a trajectory network (None for act3d_planner).
+/// and segment errors for methods with a trajectory network (None for act3d_planner), on
+/// the recorded samples only (a keyframe view's segment is not a path from its state).
 pub fn open_loop_errors(policy: &Policy, samples: &[Sample], batch_size: usize) -> Result<(Vec<KeyposeError>, Option<Vec<SegmentError>>), PolicyError> {
     let actions = predict_samples(policy, samples, batch_size)?;
     let keyposes = actions.iter().zip(samples).map(|(a, s)| keypose_error(a, s)).collect();
     let head = policy.config().has_keypose_head();
-    let segments = policy
-        .diffuser
-        .as_ref()
-        .map(|_| actions.iter().zip(samples).filter_map(|(a, s)| segment_error(a, s, samples, head)).collect());
+    let recorded: Vec<Sample> = samples.iter().filter(|s| s.view.is_none()).cloned().collect();
+    let segments = policy.diffuser.as_ref().map(|_| {
+        actions.iter().zip(samples).filter(|(_, s)| s.view.is_none()).filter_map(|(a, s)| segment_error(a, s, &recorded, head)).collect()
+    });
     Ok((keyposes, segments))
 }
 
@@ -548,6 +552,31 @@ mod tests {
             assert!(a.timings.denoising_s > 0.0);
         }
         assert!(Policy::untrained(Config::preset("smoke", "act3d_planner").unwrap(), ws(), Device::Cpu).unwrap().diffuser.is_none());
+    }
+
+    #[test]
+    fn a_keypose_only_sample_leaves_the_segment_loss_untouched() {
+        // weights 0 (a keyframe view's sample): its segment does not enter the denoiser's loss
+        let cfg = Config::preset("smoke", "chained_diffuser").unwrap();
+        let p = Policy::untrained(cfg.clone(), ws(), Device::Cpu).unwrap();
+        let o = synthetic_observation(&cfg);
+        let scene = p.model.encode(&batch(&[&o, &o], Device::Cpu));
+        let d = p.diffuser.as_ref().unwrap();
+        let ctx = d.context(&scene, None, &ws());
+        let s = cfg.diffuser.as_ref().unwrap().segment_length;
+        let seg = |shift: f64| {
+            let rows: Vec<f32> = (0..s).flat_map(|i| [0.1 + 0.01 * i as f32, 0.0, 0.3, 1.0, 0.0, 0.0, 0.0, 1.0]).collect();
+            let a = Tensor::from_slice(&rows).view([1, s, 8]);
+            Tensor::cat(&[a.shallow_clone(), a + shift], 0)
+        };
+        let loss = |segment: &Tensor, w: [f32; 2]| {
+            let (mse, grip) = d.loss(&mut Rng::new(3, 0), &ctx, segment, &Tensor::from_slice(&w), &ws(), false);
+            (mse.double_value(&[]), grip.double_value(&[]))
+        };
+        let (a, b) = (seg(0.0), seg(0.05));
+        assert_eq!(loss(&a, [1.0, 0.0]), loss(&b, [1.0, 0.0]), "a weight-0 sample's segment changed the loss");
+        assert_ne!(loss(&a, [1.0, 1.0]), loss(&b, [1.0, 1.0]));
+        assert_eq!(loss(&a, [0.0, 0.0]), (0.0, 0.0));
     }
 
     #[test]

@@ -209,6 +209,8 @@ fn read_dataset<'py>(py: Python<'py>, folder: std::path::PathBuf, segment_length
         d.set_item("cameras", s.cameras.clone())?;
         d.set_item("start", s.start)?;
         d.set_item("end", s.end)?;
+        d.set_item("view", s.view)?;
+        d.set_item("keypose_only", s.keypose_only)?;
         let arr = |v: Vec<f64>, shape: &[usize]| ArrayD::from_shape_vec(IxDyn(shape), v).expect("shape").into_pyarray(py);
         d.set_item("images", ArrayD::from_shape_vec(IxDyn(&[ncam, h, w, 3]), s.images).expect("shape").into_pyarray(py))?;
         d.set_item("depth", ArrayD::from_shape_vec(IxDyn(&[ncam, h, w]), s.depth).expect("shape").into_pyarray(py))?;

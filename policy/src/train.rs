@@ -262,7 +262,8 @@ pub struct TrainSet {
 /// Samples as stacked rows: images (N, C, H, W, 3) uint8, the token positions lifted from
 /// depth (which depend on the sample only, so they are not recomputed per step), proprio
 /// (N, 8), instruction tokens (N, L, D) and mask (N, L), and each sample's target keypose
-/// (N, 8) and segment (N, S, 8). A training batch is the same with N = batch size. With crop
+/// (N, 8) and segment (N, S, 8), and whether its segment trains (N,: 0 for a keypose-only
+/// sample, a keyframe view). A training batch is the same with N = batch size. With crop
 /// augmentation the raw views (`RawViews`) are kept too: a cropped view is lifted anew.
 struct TrainRows {
     images: Tensor,
@@ -273,6 +274,7 @@ struct TrainRows {
     instruction_mask: Tensor,
     keyposes: Tensor,
     segments: Tensor,
+    segment_weights: Tensor,
 }
 
 /// Depth (N, C, H, W), intrinsics (N, C, 3, 3) and camera_to_world (N, C, 4, 4).
@@ -296,6 +298,7 @@ impl TrainRows {
             instruction_mask: pick(&self.instruction_mask),
             keyposes: pick(&self.keyposes),
             segments: pick(&self.segments),
+            segment_weights: pick(&self.segment_weights),
         }
     }
 }
@@ -312,6 +315,7 @@ impl TrainSet {
         let n = samples.len() as i64;
         let keyposes: Vec<f32> = samples.iter().flat_map(|s| s.keypose.map(|v| v as f32)).collect();
         let segments: Vec<f32> = samples.iter().flat_map(|s| s.segment.iter().flat_map(|p| p.map(|v| v as f32))).collect();
+        let segment_weights: Vec<f32> = samples.iter().map(|s| if s.keypose_only { 0.0 } else { 1.0 }).collect();
         // stacked in chunks: lifting holds every pixel's xyz of a chunk at once
         let (mut images, mut lifted, mut proprio, mut instruction, mut mask) = (Vec::new(), Vec::new(), Vec::new(), Vec::new(), Vec::new());
         let (mut depth, mut intrinsics, mut camera_to_world) = (Vec::new(), Vec::new(), Vec::new());
@@ -339,6 +343,7 @@ impl TrainSet {
             instruction_mask: Tensor::cat(&mask, 0),
             keyposes: Tensor::from_slice(&keyposes).view([n, 8]),
             segments: Tensor::from_slice(&segments).view([n, segment_length as i64, 8]),
+            segment_weights: Tensor::from_slice(&segment_weights),
         };
         let set = TrainSet { rows, len: samples.len(), workspace };
         Ok((set, info))
@@ -458,7 +463,7 @@ impl Trainer<'_> {
                     laps.lap("keypose prediction for the denoiser (no grad)");
                 }
                 let ctx = d.context(&scene, predicted_keypose.as_ref(), &workspace);
-                let (mse, grip) = d.loss(&mut rng, &ctx, seg, &workspace, cfg.method == "act3d_regression");
+                let (mse, grip) = d.loss(&mut rng, &ctx, seg, &b.segment_weights, &workspace, cfg.method == "act3d_regression");
                 let term = &mse * dcfg.diffusion_weight + &grip * dcfg.gripper_weight;
                 loss = loss + &term;
                 backward_parts.push(("denoiser backward", term));
