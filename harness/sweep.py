@@ -23,6 +23,7 @@ The spec is TOML:
     steps = { act3d_planner = 20 }   # optional: training steps per method
     demo_perturbation = { posture_std = 0.3, position_std = 0.02, rotation_std_deg = 5.0 }
                                      # optional: DART-style demos (tasks.expert.Perturbation)
+    demo_keyframe_views = { count = 3 }  # optional: perturbed keypose samples (harness.demos.KeyframeViews)
 
 An ablation spec (it has a `factor`) varies one setting of one method on some tasks of a
 benchmark spec (`base`), reusing that benchmark's demos and trained checkpoints:
@@ -104,6 +105,8 @@ class Spec:
     perturb_groups: list = dataclasses.field(default_factory=lambda: ["A", "B"])
     # DART-style noise in the recorded demos: tasks.expert.Perturbation's settings ({}: plain demos)
     demo_perturbation: dict = dataclasses.field(default_factory=dict)
+    # perturbed keypose samples at the demos' free keyframes: harness.demos.KeyframeViews' settings ({}: none)
+    demo_keyframe_views: dict = dataclasses.field(default_factory=dict)
     # config overrides for every training job, e.g. { "training.rotation_weight" = 10 }
     train_overrides: dict = dataclasses.field(default_factory=dict)
 
@@ -142,6 +145,12 @@ class Spec:
             Perturbation(**spec.demo_perturbation)
         except (TypeError, ValueError) as e:
             raise ValueError(f"{path}: demo_perturbation: {e}; keys: {', '.join(Perturbation.SETTINGS)}") from None
+        from harness.demos import KeyframeViews
+
+        try:
+            KeyframeViews(**spec.demo_keyframe_views)
+        except (TypeError, ValueError) as e:
+            raise ValueError(f"{path}: demo_keyframe_views: {e}; keys: {', '.join(KeyframeViews.SETTINGS)}") from None
         return spec
 
 
@@ -172,7 +181,8 @@ def plan(spec: Spec) -> list[Job]:
         demos = str(out / "demos" / task)
         if learned:
             jobs.append(Job("demos", f"demos {task}", {"task": task, "episodes": spec.demos, "out": demos,
-                                                       "perturbation": spec.demo_perturbation}, []))
+                                                       "perturbation": spec.demo_perturbation,
+                                                       "keyframe_views": spec.demo_keyframe_views}, []))
         for seed in spec.train_seeds:
             for method in learned:
                 after = [f"demos {task}"]
@@ -442,7 +452,8 @@ def run_job(job: Job) -> dict:
         from tasks.expert import Perturbation
 
         outcomes = demos.record(a["task"], a["episodes"], Path(a["out"]), progress=False,
-                                perturbation=Perturbation(**a.get("perturbation", {})))
+                                perturbation=Perturbation(**a.get("perturbation", {})),
+                                views=demos.KeyframeViews(**a.get("keyframe_views", {})))
         failed = [o for o in outcomes if o.status == "failed"]
         recorded = len(list(Path(a["out"]).glob("*.mcap")))
         if recorded == 0:

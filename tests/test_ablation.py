@@ -116,6 +116,14 @@ def test_spec_demo_perturbation_is_checked_and_reaches_the_demo_jobs(tmp_path):
         bad = _write(tmp_path, "b.toml", BASE.format(out=tmp_path / "b") + f"demo_perturbation = {body}\n")
         with pytest.raises(ValueError, match=message):
             sweep.load(bad)
+    # demo_keyframe_views: checked, carried by the demo jobs
+    good = _write(tmp_path, "v.toml", BASE.format(out=tmp_path / "v") + "demo_keyframe_views = { count = 3 }\n")
+    jobs = [j for j in sweep.plan(sweep.load(good)) if j.kind == "demos"]
+    assert jobs and all(j.args["keyframe_views"] == {"count": 3} for j in jobs)
+    for body, message in {"{ count = 99 }": "keyframe views", "{ wobble = 1.0 }": "wobble"}.items():
+        bad = _write(tmp_path, "b.toml", BASE.format(out=tmp_path / "b") + f"demo_keyframe_views = {body}\n")
+        with pytest.raises(ValueError, match=message):
+            sweep.load(bad)
     # train_overrides: checked against each method's config, carried by every training job
     good = _write(tmp_path, "o.toml", BASE.format(out=tmp_path / "o") + 'train_overrides = { "training.rotation_weight" = 10.0 }\n')
     jobs = [j for j in sweep.plan(sweep.load(good)) if j.kind == "train"]
