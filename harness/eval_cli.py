@@ -13,7 +13,6 @@ from harness import results as store
 from harness.evaluate import EpisodeKey, Executor, ExpertPolicy, RustPolicy
 from harness.stats import wilson_interval
 
-DEFAULT_RESULTS = Path("runs/results.sqlite")
 RECORD_EVERY = 4  # control steps between recorded frames (--record)
 
 

@@ -57,6 +57,8 @@ class PolicyError(Exception):
 
 class EpisodeFailure(Exception):
     def __init__(self, reason: str, detail: str = ""):
+        if reason not in FAILURE_REASONS:
+            raise ValueError(f"failure reason {reason!r} is not one of {FAILURE_REASONS}")
         super().__init__(f"{reason}: {detail}")
         self.reason, self.detail = reason, detail
 

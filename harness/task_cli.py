@@ -18,13 +18,9 @@ from tasks import registry
 def list_tasks() -> list[dict]:
     out = []
     for name in registry.TASK_MODULES:
-        if name not in registry.built_tasks():
-            out.append({"name": name, "built": False})
-            continue
         cls = registry.task_class(name)
         out.append({
             "name": name,
-            "built": True,
             "group": cls.GROUP,
             "env_id": registry.env_id(name),
             "variations": [list(v) for v in cls.VARIATIONS],
@@ -236,9 +232,9 @@ def controller_tracking(task: str, seed: int, controller: str, reference: str = 
 
 
 def _bench_tasks(names: list[str] | None) -> list[str] | None:
-    """The tasks a bench command runs (default: every built task), or None after saying
+    """The tasks a bench command runs (default: every task), or None after saying
     which name is unknown."""
-    tasks = names or registry.built_tasks()
+    tasks = names or list(registry.TASK_MODULES)
     try:
         for t in tasks:
             registry.task_class(t)
@@ -319,9 +315,6 @@ def main(args) -> int:
             print(json.dumps(rows))
         else:
             for r in rows:
-                if not r["built"]:
-                    print(f"{r['name']:<26} (not built yet)")
-                    continue
                 print(f"{r['name']:<26} group {r['group']}  {len(r['variations'])} variation(s)")
                 for i, v in enumerate(r["variations"]):
                     print(f"    {i}: {v[0]!r}" + (f" (+{len(v) - 1} phrasings)" if len(v) > 1 else ""))
@@ -347,7 +340,7 @@ def main(args) -> int:
                 print(f"    wrote {f}")
         return 0
     if args.tasks_command == "table":
-        tasks = args.tasks or registry.built_tasks()
+        tasks = args.tasks or list(registry.TASK_MODULES)
         try:
             for t in tasks:
                 registry.task_class(t)

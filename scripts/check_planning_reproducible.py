@@ -44,10 +44,10 @@ def main() -> int:
     ap.add_argument("--out", type=Path, required=True)
     ap.add_argument("--episodes", type=int, default=10)
     ap.add_argument("--seed-start", type=int, default=0, help="first seed (default 0: the training range, never test seeds)")
-    ap.add_argument("--tasks", nargs="*", help="default: every built task")
+    ap.add_argument("--tasks", nargs="*", help="default: every task")
     ap.add_argument("--workers", type=int, default=2, help="processes at a time (one per core)")
     args = ap.parse_args()
-    tasks = args.tasks or registry.built_tasks()
+    tasks = args.tasks or list(registry.TASK_MODULES)
     for t in tasks:
         registry.task_class(t)  # an unknown task: a clear error before any run
     args.out.mkdir(parents=True, exist_ok=True)

@@ -4,7 +4,6 @@ env ids, and the disjoint seed ranges of training demos and test episodes."""
 from __future__ import annotations
 
 import importlib
-import importlib.util
 
 # Seed ranges (EVALUATION.md: demos and test episodes never share a seed).
 TRAIN_SEED_START = 0  # demos
@@ -41,21 +40,10 @@ def env_id(task: str) -> str:
     return f"rlb_{task}-v0"
 
 
-def built_tasks() -> list[str]:
-    """Tasks whose module exists (the suite is built up issue by issue)."""
-    out = []
-    for name, module in TASK_MODULES.items():
-        if importlib.util.find_spec(module) is not None:
-            out.append(name)
-    return out
-
-
 def task_class(task: str):
     """The task's env class (importing its module registers the env id)."""
     if task not in TASK_MODULES:
         raise KeyError(f"unknown task {task!r}; the suite has {sorted(TASK_MODULES)}")
-    if task not in built_tasks():
-        raise KeyError(f"task {task!r} is not built yet; built tasks: {built_tasks()}")
     module = importlib.import_module(TASK_MODULES[task])
     return module.TASK
 

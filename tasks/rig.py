@@ -20,7 +20,6 @@ ROBOT_BASE_X = -0.52  # m, Panda base behind the task origin (TASKS.md)
 WORKSPACE_LOOK_AT = (0.10, 0.0, 0.05)  # m, what the shoulder cameras look at
 
 CAMERA_NAMES = ("left_shoulder", "right_shoulder", "wrist", "front")
-HIVEFORMER_CAMERAS = ("left_shoulder", "right_shoulder", "wrist")  # the paper's 3 views
 SHOULDER_CAMERAS = ("left_shoulder", "right_shoulder")
 
 RESOLUTIONS = {"cpu": 128, "paper": 256}  # square images per preset

@@ -12,10 +12,6 @@ from tasks import registry
 ALL_TASKS = list(registry.TASK_MODULES)
 
 
-def test_every_task_is_built():
-    assert registry.built_tasks() == ALL_TASKS
-
-
 @pytest.mark.parametrize("task", ALL_TASKS)
 def test_initial_state_fails(envs, task):
     for variation in range(len(registry.task_class(task).VARIATIONS)):
