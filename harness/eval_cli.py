@@ -201,8 +201,8 @@ def main(args) -> int:
 
     from tasks import registry
 
-    if args.task not in registry.TASK_MODULES:
-        print(f"error: unknown task {args.task!r}; the suite has {', '.join(sorted(registry.TASK_MODULES))}", file=sys.stderr)
+    if args.task not in registry.TASKS:
+        print(f"error: unknown task {args.task!r}; the suite has {', '.join(sorted(registry.TASKS))}", file=sys.stderr)
         return 2
     try:
         policy = make_policy(args.method, args.checkpoint)

@@ -80,8 +80,8 @@ def train(args) -> int:
     from harness.provenance import git_commit
     from tasks import registry
 
-    if args.task not in registry.TASK_MODULES:
-        print(f"error: unknown task {args.task!r}; the suite has {', '.join(sorted(registry.TASK_MODULES))}", file=sys.stderr)
+    if args.task not in registry.TASKS:
+        print(f"error: unknown task {args.task!r}; the suite has {', '.join(sorted(registry.TASKS))}", file=sys.stderr)
         return 2
     folders = demo_folders(args.task, args.demos)
     cfg = cp.default_config(args.preset, args.method)

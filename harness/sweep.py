@@ -118,8 +118,8 @@ class Spec:
         if spec.preset not in PRESETS:
             raise ValueError(f"{path}: preset {spec.preset!r}; presets: {', '.join(PRESETS)}")
         for t in spec.tasks:
-            if t not in registry.TASK_MODULES:
-                raise ValueError(f"{path}: unknown task {t!r}; the suite has {', '.join(sorted(registry.TASK_MODULES))}")
+            if t not in registry.TASKS:
+                raise ValueError(f"{path}: unknown task {t!r}; the suite has {', '.join(sorted(registry.TASKS))}")
         for m in spec.methods:
             if m not in ALL_METHODS:
                 raise ValueError(f"{path}: unknown method {m!r}; methods: {', '.join(ALL_METHODS)}")

@@ -17,7 +17,7 @@ from tasks import registry
 
 def list_tasks() -> list[dict]:
     out = []
-    for name in registry.TASK_MODULES:
+    for name in registry.TASKS:
         cls = registry.task_class(name)
         out.append({
             "name": name,
@@ -234,7 +234,7 @@ def controller_tracking(task: str, seed: int, controller: str, reference: str = 
 def _bench_tasks(names: list[str] | None) -> list[str] | None:
     """The tasks a bench command runs (default: every task), or None after saying
     which name is unknown."""
-    tasks = names or list(registry.TASK_MODULES)
+    tasks = names or list(registry.TASKS)
     try:
         for t in tasks:
             registry.task_class(t)
@@ -340,7 +340,7 @@ def main(args) -> int:
                 print(f"    wrote {f}")
         return 0
     if args.tasks_command == "table":
-        tasks = args.tasks or list(registry.TASK_MODULES)
+        tasks = args.tasks or list(registry.TASKS)
         try:
             for t in tasks:
                 registry.task_class(t)

@@ -47,7 +47,7 @@ def main() -> int:
     ap.add_argument("--tasks", nargs="*", help="default: every task")
     ap.add_argument("--workers", type=int, default=2, help="processes at a time (one per core)")
     args = ap.parse_args()
-    tasks = args.tasks or list(registry.TASK_MODULES)
+    tasks = args.tasks or list(registry.TASKS)
     for t in tasks:
         registry.task_class(t)  # an unknown task: a clear error before any run
     args.out.mkdir(parents=True, exist_ok=True)

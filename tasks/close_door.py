@@ -14,12 +14,11 @@ from __future__ import annotations
 import numpy as np
 import sapien
 import torch
-from mani_skill.utils.registration import register_env
 from scipy.spatial.transform import Rotation
 
 from tasks import build, expert
 from tasks.base import RigTask
-from tasks.registry import env_id
+from tasks.registry import env_id, register_task
 
 # The hand approaches the door face (door +x) pitched 20 degrees down, fingers closing
 # vertically across the horizontal lever. Columns: the hand's x, y, z in the door frame.
@@ -28,7 +27,7 @@ GRASP_ROT = Rotation.from_euler("y", 20, degrees=True) * Rotation.from_matrix(
 )
 
 
-@register_env(env_id("close_door"), max_episode_steps=500)
+@register_task
 class CloseDoor(RigTask):
     NAME = "close_door"
     GROUP = "B"
@@ -105,6 +104,3 @@ class CloseDoor(RigTask):
         yield expert.Arc(pivot=np.asarray(self.frame.p, dtype=float), axis=np.array([0.0, 0.0, 1.0]), angle=-(a + np.deg2rad(1.0)))
         yield expert.Grip(1.0)
         yield expert.Line(expert.retreat(self.tcp_pose(), 0.08))
-
-
-TASK = CloseDoor

@@ -18,12 +18,11 @@ from __future__ import annotations
 import numpy as np
 import sapien
 import torch
-from mani_skill.utils.registration import register_env
 from scipy.spatial.transform import Rotation
 
 from tasks import build, expert
 from tasks.base import RigTask
-from tasks.registry import env_id
+from tasks.registry import env_id, register_task
 
 # Hand approaching the box front (box +x) pitched 40 degrees down (less leaves the lip out
 # of reach for some yaws), fingers closing
@@ -33,7 +32,7 @@ GRASP_ROT = Rotation.from_euler("y", 40, degrees=True) * Rotation.from_matrix(
 )
 
 
-@register_env(env_id("open_box"), max_episode_steps=700)
+@register_task
 class OpenBox(RigTask):
     NAME = "open_box"
     GROUP = "B"
@@ -119,6 +118,3 @@ class OpenBox(RigTask):
         axis = build.pose_to_world(self.frame, [0.0, 0.0, 0.0], Rotation.identity())
         axis = expert.rot(axis).apply([0.0, 1.0, 0.0])
         yield from expert.open_caged_lid(self, lambda d: to_world(lip + d), pivot, axis, 0.08, self.is_success)
-
-
-TASK = OpenBox

@@ -14,11 +14,10 @@ from __future__ import annotations
 import numpy as np
 import sapien
 import torch
-from mani_skill.utils.registration import register_env
 
 from tasks import build, expert
 from tasks.base import RigTask
-from tasks.registry import env_id
+from tasks.registry import env_id, register_task
 
 # The hand approaches along fridge +x pitched 20 degrees down (a level approach at this
 # height puts the Panda's wrist joint at its limit), fingers closing along fridge y.
@@ -26,7 +25,7 @@ from tasks.registry import env_id
 GRASP_ROT = build.front_grasp(np.deg2rad(20.0))
 
 
-@register_env(env_id("open_fridge"), max_episode_steps=700)
+@register_task
 class OpenFridge(RigTask):
     NAME = "open_fridge"
     GROUP = "B"
@@ -112,6 +111,3 @@ class OpenFridge(RigTask):
         yield expert.Arc(pivot=pivot, axis=np.array([0.0, 0.0, 1.0]), angle=self.OPEN_ANGLE)
         yield expert.Grip(1.0)
         yield expert.Line(expert.retreat(self.tcp_pose(), 0.08))
-
-
-TASK = OpenFridge

@@ -19,12 +19,11 @@ from __future__ import annotations
 import numpy as np
 import sapien
 import torch
-from mani_skill.utils.registration import register_env
 from scipy.spatial.transform import Rotation
 
 from tasks import build, expert
 from tasks.base import RigTask
-from tasks.registry import env_id
+from tasks.registry import env_id, register_task
 
 # Hand approaching the door (oven +x) pitched 30 degrees down, fingers closing vertically.
 GRASP_ROT = Rotation.from_euler("y", 30, degrees=True) * Rotation.from_matrix(
@@ -33,7 +32,7 @@ GRASP_ROT = Rotation.from_euler("y", 30, degrees=True) * Rotation.from_matrix(
 TOP_DOWN = Rotation.from_euler("x", 180, degrees=True)
 
 
-@register_env(env_id("open_oven"), max_episode_steps=600)
+@register_task
 class OpenOven(RigTask):
     NAME = "open_oven"
     GROUP = "B"
@@ -135,6 +134,3 @@ class OpenOven(RigTask):
         yield expert.Line(to_world(press_local(a, 0.015), TOP_DOWN), speed=expert.CONTACT_SPEED)
         yield expert.Arc(pivot=pivot, axis=axis, angle=np.deg2rad(88.0) - a, hand_turn=0.0)
         yield expert.Line(self.tcp_pose() + np.r_[0.0, 0.0, 0.10, np.zeros(4)])
-
-
-TASK = OpenOven

@@ -31,12 +31,11 @@ from __future__ import annotations
 import numpy as np
 import sapien
 import torch
-from mani_skill.utils.registration import register_env
 from scipy.spatial.transform import Rotation
 
 from tasks import build, expert
 from tasks.base import RigTask
-from tasks.registry import env_id
+from tasks.registry import env_id, register_task
 
 COLOR_NAMES = tuple(build.COLORS)  # variation i -> target colour i
 TOP_DOWN = Rotation.from_euler("x", 180, degrees=True)  # TCP z down, fingers closing along world y
@@ -44,7 +43,7 @@ MARKER_RGB = (0.0, 1.0, 0.0)
 
 
 
-@register_env(env_id("pick_and_lift"), max_episode_steps=300)
+@register_task
 class PickAndLift(RigTask):
     NAME = "pick_and_lift"
     GROUP = "A"
@@ -154,6 +153,3 @@ class PickAndLift(RigTask):
         yield expert.Line(expert.with_rotation(grasp + [0.0, 0.0, self.LIFT], hand))
         # the cube's centre (= the TCP) to the sphere's centre, inside the cone
         yield expert.Plan(expert.with_rotation([*self.marker_world[:2], self.MARKER_Z], hand), ignore=("target_cube",))
-
-
-TASK = PickAndLift

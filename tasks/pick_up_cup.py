@@ -30,19 +30,18 @@ from __future__ import annotations
 import numpy as np
 import sapien
 import torch
-from mani_skill.utils.registration import register_env
 from scipy.spatial.transform import Rotation
 
 from tasks import build, expert, rig
 from tasks.base import RigTask
-from tasks.registry import env_id
+from tasks.registry import env_id, register_task
 
 COLOR_NAMES = tuple(build.COLORS)  # variation i -> target colour i
 TOP_DOWN = Rotation.from_euler("x", 180, degrees=True)  # TCP z down, fingers closing along world y
 
 
 
-@register_env(env_id("pick_up_cup"), max_episode_steps=300)
+@register_task
 class PickUpCup(RigTask):
     NAME = "pick_up_cup"
     GROUP = "A"
@@ -191,6 +190,3 @@ class PickUpCup(RigTask):
         yield expert.Line(expert.with_rotation(rim - [0.0, 0.0, self.PINCH_DEPTH], hand), speed=expert.CONTACT_SPEED)
         yield expert.Grip(0.0, steps=15)
         yield expert.Line(expert.with_rotation([rim[0], rim[1], self.LIFT_Z], hand))
-
-
-TASK = PickUpCup

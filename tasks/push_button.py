@@ -24,18 +24,17 @@ from __future__ import annotations
 import numpy as np
 import sapien
 import torch
-from mani_skill.utils.registration import register_env
 from scipy.spatial.transform import Rotation
 
 from tasks import build, expert
 from tasks.base import RigTask
-from tasks.registry import env_id
+from tasks.registry import env_id, register_task
 
 COLOR_NAMES = tuple(build.COLORS)[:18]  # variation i -> cap colour i
 TOP_DOWN = Rotation.from_euler("x", 180, degrees=True)  # TCP z pointing down
 
 
-@register_env(env_id("push_button"), max_episode_steps=200)
+@register_task
 class PushButton(RigTask):
     NAME = "push_button"
     GROUP = "A"
@@ -118,6 +117,3 @@ class PushButton(RigTask):
         yield expert.Grip(self.GRIP_NEARLY_CLOSED)
         yield expert.Plan(to_world(top + self.APPROACH))
         yield expert.Line(to_world(top - self.PRESS_DEPTH + self.FINGER_REACH), speed=expert.CONTACT_SPEED)
-
-
-TASK = PushButton

@@ -15,13 +15,12 @@ from __future__ import annotations
 import numpy as np
 import sapien
 import torch
-from mani_skill.utils.registration import register_env
 from scipy.spatial.transform import Rotation
 
 from harness.planner import reach_margin
 from tasks import build, expert
 from tasks.base import RigTask
-from tasks.registry import env_id
+from tasks.registry import env_id, register_task
 
 # Front approach pitched 30 degrees down, fingers closing across the book's thickness (y).
 FRONT_GRASP = build.front_grasp(np.deg2rad(30.0))
@@ -29,7 +28,7 @@ COUNT_WORDS = ("one book", "two books", "three books")
 BOOK_COLORS = ((0.7, 0.1, 0.1), (0.1, 0.3, 0.7), (0.1, 0.55, 0.2))
 
 
-@register_env(env_id("put_books_on_bookshelf"), max_episode_steps=1500)
+@register_task
 class PutBooksOnBookshelf(RigTask):
     NAME = "put_books_on_bookshelf"
     GROUP = "B"
@@ -121,6 +120,3 @@ class PutBooksOnBookshelf(RigTask):
             yield expert.Line(to_world(inserted - [0.0, 0.0, 0.01]), speed=expert.CONTACT_SPEED)
             yield expert.Grip(1.0)
             yield expert.Line(to_world(inserted + [-0.12, 0.0, 0.0]))
-
-
-TASK = PutBooksOnBookshelf

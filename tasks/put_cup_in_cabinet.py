@@ -19,13 +19,12 @@ from __future__ import annotations
 import numpy as np
 import sapien
 import torch
-from mani_skill.utils.registration import register_env
 from scipy.spatial.transform import Rotation
 
 from harness.planner import reach_margin
 from tasks import build, expert
 from tasks.base import RigTask
-from tasks.registry import env_id
+from tasks.registry import env_id, register_task
 
 # Front approach pitched 35 degrees down (a flatter hand cannot reach this low), fingers closing horizontally (frame y).
 # Columns: the hand's x, y, z in the cabinet frame.
@@ -44,7 +43,7 @@ CUP_GRASP_MIN_MARGIN = 0.4  # rad to the nearest joint limit, to take the prefer
 SIDES = ("left", "right")  # variation index -> compartment (left = +y)
 
 
-@register_env(env_id("put_cup_in_cabinet"), max_episode_steps=900)
+@register_task
 class PutCupInCabinet(RigTask):
     NAME = "put_cup_in_cabinet"
     GROUP = "B"
@@ -194,6 +193,3 @@ class PutCupInCabinet(RigTask):
         yield expert.Line(to_world(inside - [0.0, 0.0, 0.032]), speed=expert.CONTACT_SPEED)
         yield expert.Grip(1.0)
         yield expert.Line(to_world([-0.12, inside[1], inside[2]]))
-
-
-TASK = PutCupInCabinet

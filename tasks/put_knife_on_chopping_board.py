@@ -33,13 +33,12 @@ from __future__ import annotations
 import numpy as np
 import sapien
 import torch
-from mani_skill.utils.registration import register_env
 from scipy.spatial.transform import Rotation
 
 from harness.planner import reach_margin
 from tasks import build, expert
 from tasks.base import RigTask
-from tasks.registry import env_id
+from tasks.registry import env_id, register_task
 
 TILT = np.deg2rad(5.0)
 # The block leans its top away from the robot: a turn about the frame's y.
@@ -54,7 +53,7 @@ GRASP_ROT = Rotation.from_euler("y", 25, degrees=True) * SIDE_GRASP
 TURN = Rotation.from_euler("y", np.pi / 2)
 
 
-@register_env(env_id("put_knife_on_chopping_board"), max_episode_steps=700)
+@register_task
 class PutKnifeOnChoppingBoard(RigTask):
     NAME = "put_knife_on_chopping_board"
     GROUP = "A"
@@ -223,6 +222,3 @@ class PutKnifeOnChoppingBoard(RigTask):
         yield expert.Line(place, speed=expert.CONTACT_SPEED)
         yield expert.Grip(1.0)
         yield expert.Line(above)
-
-
-TASK = PutKnifeOnChoppingBoard

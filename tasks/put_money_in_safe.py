@@ -24,14 +24,13 @@ from __future__ import annotations
 import numpy as np
 import sapien
 import torch
-from mani_skill.utils.registration import register_env
 
 from tasks import build, expert, safe
 from tasks.base import RigTask
-from tasks.registry import env_id
+from tasks.registry import env_id, register_task
 
 
-@register_env(env_id("put_money_in_safe"), max_episode_steps=450)
+@register_task
 class PutMoneyInSafe(RigTask):
     NAME = "put_money_in_safe"
     GROUP = "A"
@@ -111,6 +110,3 @@ class PutMoneyInSafe(RigTask):
         yield expert.Line(insert, speed=expert.CONTACT_SPEED)
         yield expert.Grip(1.0)
         yield expert.Line(pre_insert)
-
-
-TASK = PutMoneyInSafe

@@ -25,13 +25,12 @@ from __future__ import annotations
 import numpy as np
 import sapien
 import torch
-from mani_skill.utils.registration import register_env
 from scipy.spatial.transform import Rotation
 
 from harness.planner import reach_margin
 from tasks import build, expert
 from tasks.base import RigTask
-from tasks.registry import env_id
+from tasks.registry import env_id, register_task
 
 COLOR_NAMES = tuple(build.COLORS)  # variation i -> target colour i
 TOP_DOWN = Rotation.from_euler("x", 180, degrees=True)  # TCP z pointing down
@@ -45,7 +44,7 @@ def visual_sphere(scene, name, radius, rgb):
     return b.build_kinematic(name=name)
 
 
-@register_env(env_id("reach_target"), max_episode_steps=200)
+@register_task
 class ReachTarget(RigTask):
     NAME = "reach_target"
     GROUP = "A"
@@ -129,6 +128,3 @@ class ReachTarget(RigTask):
         goals = [expert.with_rotation(p, self.hand_rotation(p, pitch)) for pitch in self.PITCHES_DEG]
         best = max(goals, key=lambda g: reach_margin(self, g))
         yield expert.Plan(best)
-
-
-TASK = ReachTarget

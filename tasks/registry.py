@@ -10,42 +10,56 @@ TRAIN_SEED_START = 0  # demos
 VALID_SEED_START = 500_000  # validation split, drawn from the demo side
 TEST_SEED_START = 1_000_000  # evaluation episodes
 
-# task name -> module under tasks/ that defines and registers it (group B first, as built)
-TASK_MODULES = {
-    "wipe_desk": "tasks.wipe_desk",
-    "open_fridge": "tasks.open_fridge",
-    "put_cup_in_cabinet": "tasks.put_cup_in_cabinet",
-    "open_oven": "tasks.open_oven",
-    "close_door": "tasks.close_door",
-    "open_box": "tasks.open_box",
-    "unplug_charger": "tasks.unplug_charger",
-    "take_frame_off_hanger": "tasks.take_frame_off_hanger",
-    "put_books_on_bookshelf": "tasks.put_books_on_bookshelf",
-    "take_shoes_out_of_box": "tasks.take_shoes_out_of_box",
+# every task, by name; the module tasks/<name>.py defines it and registers it (register_task); group B first
+TASKS = (
+    "wipe_desk",
+    "open_fridge",
+    "put_cup_in_cabinet",
+    "open_oven",
+    "close_door",
+    "open_box",
+    "unplug_charger",
+    "take_frame_off_hanger",
+    "put_books_on_bookshelf",
+    "take_shoes_out_of_box",
     # group A (paper Table 1)
-    "pick_and_lift": "tasks.pick_and_lift",
-    "pick_up_cup": "tasks.pick_up_cup",
-    "push_button": "tasks.push_button",
-    "put_knife_on_chopping_board": "tasks.put_knife_on_chopping_board",
-    "put_money_in_safe": "tasks.put_money_in_safe",
-    "reach_target": "tasks.reach_target",
-    "slide_block_to_target": "tasks.slide_block_to_target",
-    "stack_wine": "tasks.stack_wine",
-    "take_money_out_safe": "tasks.take_money_out_safe",
-    "take_umbrella_out_of_umbrella_stand": "tasks.take_umbrella_out_of_umbrella_stand",
-}
+    "pick_and_lift",
+    "pick_up_cup",
+    "push_button",
+    "put_knife_on_chopping_board",
+    "put_money_in_safe",
+    "reach_target",
+    "slide_block_to_target",
+    "stack_wine",
+    "take_money_out_safe",
+    "take_umbrella_out_of_umbrella_stand",
+)
 
 
 def env_id(task: str) -> str:
     return f"rlb_{task}-v0"
 
 
+_CLASSES: dict = {}  # name -> task class, filled by register_task as the modules are imported
+
+
+def register_task(cls):
+    """Class decorator of a task: registers it with ManiSkill under env_id(cls.NAME), its
+    episode limit its CONTROL_STEP_BUDGET (each fact stated once, in the class)."""
+    from mani_skill.utils.registration import register_env
+
+    _CLASSES[cls.NAME] = cls
+    return register_env(env_id(cls.NAME), max_episode_steps=cls.CONTROL_STEP_BUDGET)(cls)
+
+
 def task_class(task: str):
     """The task's env class (importing its module registers the env id)."""
-    if task not in TASK_MODULES:
-        raise KeyError(f"unknown task {task!r}; the suite has {sorted(TASK_MODULES)}")
-    module = importlib.import_module(TASK_MODULES[task])
-    return module.TASK
+    if task not in TASKS:
+        raise KeyError(f"unknown task {task!r}; the suite has {sorted(TASKS)}")
+    importlib.import_module(f"tasks.{task}")
+    if task not in _CLASSES:
+        raise KeyError(f"tasks/{task}.py registers no task named {task!r} (its class needs NAME = {task!r} and @register_task)")
+    return _CLASSES[task]
 
 
 def make_env(task: str, obs_mode: str = "none", resolution: int | None = None, camera_perturb_seed=None, **kwargs):

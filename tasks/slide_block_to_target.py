@@ -21,12 +21,11 @@ import itertools
 import numpy as np
 import sapien
 import torch
-from mani_skill.utils.registration import register_env
 from scipy.spatial.transform import Rotation
 
 from tasks import build, expert
 from tasks.base import RigTask
-from tasks.registry import env_id
+from tasks.registry import env_id, register_task
 
 TOP_DOWN = Rotation.from_euler("x", 180, degrees=True)  # TCP z down, fingers opening along the frame's y
 
@@ -48,7 +47,7 @@ def boxes_overlap(c1, r1: Rotation, h1, c2, r2: Rotation, h2) -> bool:
     return True
 
 
-@register_env(env_id("slide_block_to_target"), max_episode_steps=300)
+@register_task
 class SlideBlockToTarget(RigTask):
     NAME = "slide_block_to_target"
     GROUP = "A"
@@ -130,6 +129,3 @@ class SlideBlockToTarget(RigTask):
         yield expert.Plan(to_world([start, 0.0, self.APPROACH_Z]))
         yield expert.Line(to_world([start, 0.0, self.PUSH_TCP_Z]))
         yield expert.Line(to_world([start + self.PUSH, 0.0, self.PUSH_TCP_Z]), speed=expert.CONTACT_SPEED)
-
-
-TASK = SlideBlockToTarget

@@ -36,12 +36,11 @@ from __future__ import annotations
 import numpy as np
 import sapien
 import torch
-from mani_skill.utils.registration import register_env
 from scipy.spatial.transform import Rotation
 
 from tasks import build, expert
 from tasks.base import RigTask
-from tasks.registry import env_id
+from tasks.registry import env_id, register_task
 
 # Side grasp of the upright neck, approaching along rack +x (away from the robot) pitched
 # 60 degrees down (flatter hands need the Panda's wrist near its limit this close to the
@@ -50,7 +49,7 @@ GRASP_PITCH = np.deg2rad(60.0)
 SIDE_GRASP = build.front_grasp(GRASP_PITCH)
 
 
-@register_env(env_id("stack_wine"), max_episode_steps=650)
+@register_task
 class StackWine(RigTask):
     NAME = "stack_wine"
     GROUP = "A"
@@ -224,6 +223,3 @@ class StackWine(RigTask):
         yield expert.Line(self._world(inserted, down), speed=expert.CONTACT_SPEED)
         yield expert.Grip(1.0)
         yield expert.Line(expert.retreat(self.tcp_pose(), 0.10))
-
-
-TASK = StackWine

@@ -15,13 +15,12 @@ from __future__ import annotations
 import numpy as np
 import sapien
 import torch
-from mani_skill.utils.registration import register_env
 from scipy.spatial.transform import Rotation
 
 from harness.planner import reach_margin
 from tasks import build, expert
 from tasks.base import RigTask
-from tasks.registry import env_id
+from tasks.registry import env_id, register_task
 
 PITCH = np.deg2rad(30.0)
 # Front approach pitched down, fingers closing along frame y on the frame's side bar.
@@ -29,7 +28,7 @@ PITCH = np.deg2rad(30.0)
 SIDE_GRASP = build.front_grasp(PITCH)
 
 
-@register_env(env_id("take_frame_off_hanger"), max_episode_steps=700)
+@register_task
 class TakeFrameOffHanger(RigTask):
     NAME = "take_frame_off_hanger"
     GROUP = "B"
@@ -150,6 +149,3 @@ class TakeFrameOffHanger(RigTask):
         yield expert.Line(to_world(held + [0.0, 0.0, self.FRAME_T / 2 + 0.012], flat), speed=expert.CONTACT_SPEED)
         yield expert.Grip(1.0)
         yield expert.Line(to_world(held + [0.0, 0.0, 0.12], flat))
-
-
-TASK = TakeFrameOffHanger

@@ -21,16 +21,15 @@ from __future__ import annotations
 import numpy as np
 import sapien
 import torch
-from mani_skill.utils.registration import register_env
 
 from tasks import build, expert, safe
 from tasks.base import RigTask
-from tasks.registry import env_id
+from tasks.registry import env_id, register_task
 
 ZONE_RGB = (0.55, 0.62, 0.85)  # pale blue: apart from the notes' green
 
 
-@register_env(env_id("take_money_out_safe"), max_episode_steps=600)
+@register_task
 class TakeMoneyOutSafe(RigTask):
     NAME = "take_money_out_safe"
     GROUP = "A"
@@ -113,6 +112,3 @@ class TakeMoneyOutSafe(RigTask):
         yield expert.Line(place, speed=expert.CONTACT_SPEED)
         yield expert.Grip(1.0)
         yield expert.Line(expert.retreat(place, 0.10))
-
-
-TASK = TakeMoneyOutSafe

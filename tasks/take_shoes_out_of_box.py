@@ -15,18 +15,17 @@ from __future__ import annotations
 import numpy as np
 import sapien
 import torch
-from mani_skill.utils.registration import register_env
 from scipy.spatial.transform import Rotation
 
 from tasks import build, expert
 from tasks.base import RigTask
-from tasks.registry import env_id
+from tasks.registry import env_id, register_task
 
 LID_GRASP = Rotation.from_euler("y", 40, degrees=True) * Rotation.from_matrix([[0.0, 0.0, 1.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
 TOP_DOWN = Rotation.from_euler("x", 180, degrees=True)  # fingers closing along world y
 
 
-@register_env(env_id("take_shoes_out_of_box"), max_episode_steps=1500)
+@register_task
 class TakeShoesOutOfBox(RigTask):
     NAME = "take_shoes_out_of_box"
     GROUP = "B"
@@ -134,6 +133,3 @@ class TakeShoesOutOfBox(RigTask):
             yield expert.Line(to_world(put, TOP_DOWN), speed=expert.CONTACT_SPEED)
             yield expert.Grip(1.0)
             yield expert.Line(to_world(put + [0.0, 0.0, 0.10], TOP_DOWN))
-
-
-TASK = TakeShoesOutOfBox

@@ -24,18 +24,17 @@ from __future__ import annotations
 import numpy as np
 import sapien
 import torch
-from mani_skill.utils.registration import register_env
 from scipy.spatial.transform import Rotation
 
 from tasks import build, expert
 from tasks.base import RigTask
-from tasks.registry import env_id
+from tasks.registry import env_id, register_task
 
 # Top-down hand (TCP z pointing down), fingers closing along the stand's y.
 TOP_DOWN = Rotation.from_euler("x", np.pi)
 
 
-@register_env(env_id("take_umbrella_out_of_umbrella_stand"), max_episode_steps=300)
+@register_task
 class TakeUmbrellaOutOfUmbrellaStand(RigTask):
     NAME = "take_umbrella_out_of_umbrella_stand"
     GROUP = "A"
@@ -139,6 +138,3 @@ class TakeUmbrellaOutOfUmbrellaStand(RigTask):
         yield expert.Line(to_world(grasp), speed=expert.CONTACT_SPEED)
         yield expert.Grip(0.0)
         yield expert.Line(to_world(grasp + [0.0, 0.0, self.LIFT]))
-
-
-TASK = TakeUmbrellaOutOfUmbrellaStand

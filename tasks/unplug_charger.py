@@ -14,12 +14,11 @@ from __future__ import annotations
 import numpy as np
 import sapien
 import torch
-from mani_skill.utils.registration import register_env
 from scipy.spatial.transform import Rotation
 
 from tasks import build, expert
 from tasks.base import RigTask
-from tasks.registry import env_id
+from tasks.registry import env_id, register_task
 
 # From the front, pitched 45 degrees down, fingers closing on the body's sides (socket y);
 # a top-down hand would hit the wall. Columns: the hand's x, y, z in the socket frame. The
@@ -32,7 +31,7 @@ GRASP_ROT = Rotation.from_euler("y", 45, degrees=True) * Rotation.from_matrix(
 )
 
 
-@register_env(env_id("unplug_charger"), max_episode_steps=400)
+@register_task
 class UnplugCharger(RigTask):
     NAME = "unplug_charger"
     GROUP = "B"
@@ -125,6 +124,3 @@ class UnplugCharger(RigTask):
         yield expert.Line(to_world(grasp), speed=expert.CONTACT_SPEED)
         yield expert.Grip(0.0)
         yield expert.Line(to_world(grasp + [-self.PULL, 0.0, 0.0]), speed=expert.CONTACT_SPEED)
-
-
-TASK = UnplugCharger

@@ -11,17 +11,16 @@ from __future__ import annotations
 import numpy as np
 import sapien
 import torch
-from mani_skill.utils.registration import register_env
 from scipy.spatial.transform import Rotation
 
 from tasks import build, expert
 from tasks.base import RigTask
-from tasks.registry import env_id
+from tasks.registry import env_id, register_task
 
 TOP_DOWN = Rotation.from_euler("x", 180, degrees=True)  # TCP pointing down, fingers closing along world y
 
 
-@register_env(env_id("wipe_desk"), max_episode_steps=1400)
+@register_task
 class WipeDesk(RigTask):
     NAME = "wipe_desk"
     GROUP = "B"
@@ -126,6 +125,3 @@ class WipeDesk(RigTask):
             path.append(expert.with_rotation([xs[1], y, tcp_z], wipe_rot))
         yield expert.Path(path, speed=0.15)
         yield expert.Line(expert.with_rotation([path[-1][0], path[-1][1], tcp_z + 0.08], wipe_rot))
-
-
-TASK = WipeDesk

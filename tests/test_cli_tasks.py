@@ -20,7 +20,7 @@ def test_tasks_list_json():
     out = run("tasks", "list", "--json")
     assert out.returncode == 0, out.stderr
     rows = json.loads(out.stdout)
-    assert [r["name"] for r in rows] == list(registry.TASK_MODULES)
+    assert [r["name"] for r in rows] == list(registry.TASKS)
     by_name = {r["name"]: r for r in rows}
     assert by_name["put_cup_in_cabinet"]["group"] == "B"
     assert len(by_name["put_cup_in_cabinet"]["variations"]) == 2

@@ -9,7 +9,7 @@ from task_states import SEED, place, reset, set_joint
 
 from tasks import registry
 
-ALL_TASKS = list(registry.TASK_MODULES)
+ALL_TASKS = list(registry.TASKS)
 
 
 @pytest.mark.parametrize("task", ALL_TASKS)
