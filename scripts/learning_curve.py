@@ -8,8 +8,11 @@ resumable). Writes OUT/curve.csv (one row per step count and split) and OUT/curv
 
 Splits name seed ranges: `train` (the demos' own seeds: "does it solve the scenes it learned
 from?"), `valid` (registry.VALID_SEED_START: the checkpoint rule reads only these), `test`
-(registry.TEST_SEED_START: reported, never used to choose). The checkpoint rule: the step
-count with the most validation successes, the earliest on ties (`best` in the CSV).
+(registry.TEST_SEED_START: reported, never used to choose). With `--valid-demos` (demos
+recorded on validation seeds, e.g. with keyframe views) each checkpoint's open-loop keypose
+errors on them are added to its rows (`harness eval-keyposes`). The checkpoint rule: the
+step count with the most validation successes; on ties, the lowest open-loop position error
+median on the validation demos (when given); then the earliest (`best` in the CSV).
 
     python scripts/learning_curve.py --task open_fridge --method act3d_planner \\
         --demos demos/open_fridge_p20 --steps 1000 2000 3000 --out runs/curves/p20 \\
@@ -61,6 +64,8 @@ def main(argv=None) -> int:
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--init-from", default=None, help="keypose checkpoint the training starts from (harness train --init-from)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="config override (harness train --set)")
+    p.add_argument("--valid-demos", nargs="+", default=None,
+                   help="demos on validation seeds: open-loop keypose errors per checkpoint, the rule's tie-break")
     args = p.parse_args(argv)
     steps = sorted(set(args.steps))
     out = Path(args.out)
@@ -84,6 +89,16 @@ def main(argv=None) -> int:
             shutil.rmtree(tmp, ignore_errors=True)
             shutil.copytree(folder, tmp)
             tmp.rename(snap)
+        open_loop = {}
+        if args.valid_demos:
+            e = run_json(["eval-keyposes", "--checkpoint", str(snap), "--demos", *args.valid_demos], log)
+            open_loop = {"valid_pos_cm_median": e["position_error_cm_median"], "valid_pos_cm_p90": e["position_error_cm_p90"],
+                         "valid_rot_deg_median": e["rotation_error_deg_median"], "valid_gripper_accuracy": e["gripper_accuracy"]}
+            if "keyframe_views" in e:
+                v = e["keyframe_views"]
+                open_loop.update({"valid_views_pos_cm_median": v["position_error_cm_median"],
+                                  "valid_views_rot_deg_median": v["rotation_error_deg_median"],
+                                  "valid_views_gripper_accuracy": v["gripper_accuracy"]})
         for name, start, episodes in args.split:
             s = run_json(["eval", "--task", args.task, "--method", args.method, "--checkpoint", str(snap),
                           "--episodes", str(episodes), "--seed-start", str(start), "--results", str(store),
@@ -91,10 +106,10 @@ def main(argv=None) -> int:
             rows.append({"steps": n, "split": name, "seed_start": start, "episodes": s["episodes"], "successes": s["successes"],
                          "success_rate": s["success_rate"], "wilson_lo": s["wilson_95"][0], "wilson_hi": s["wilson_95"][1],
                          "failures": json.dumps(s["failures"]), "checkpoint_hash": s["checkpoint_hash"],
-                         "train_seconds_this_call": round(train_s.get(n, 0.0), 1)})
+                         "train_seconds_this_call": round(train_s.get(n, 0.0), 1), **open_loop})
             print(f"{args.method} {n} steps, {name}: {s['successes']}/{s['episodes']} {s['failures']}", flush=True)
     valid = [r for r in rows if r["split"] == "valid"]
-    best = max(valid, key=lambda r: (r["successes"], -r["steps"]))["steps"] if valid else None
+    best = max(valid, key=lambda r: (r["successes"], -r.get("valid_pos_cm_median", 0.0), -r["steps"]))["steps"] if valid else None
     for r in rows:
         r["best"] = int(r["steps"] == best)
     with open(out / "curve.csv", "w", newline="") as f:
@@ -102,7 +117,8 @@ def main(argv=None) -> int:
         w.writeheader()
         w.writerows(rows)
     plot(rows, out / "curve.png", f"{args.task} {args.method} ({', '.join(args.demos)})")
-    print(f"checkpoint rule (most validation successes, earliest on ties): {best} steps; {out / 'curve.csv'}")
+    print(f"checkpoint rule (most validation successes, then the lowest open-loop validation error, then the earliest): "
+          f"{best} steps; {out / 'curve.csv'}")
     return 0
 
 
