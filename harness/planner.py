@@ -282,9 +282,9 @@ def plan_seed(qpos, goals) -> int:
 
 def rrt_plan(planner, goals, qpos, dt: float) -> dict:
     """mplib's RRTConnect query (joint space, to whichever of `goals` its trees meet first),
-    seeded by plan_seed. Reproducible whenever the query ends before RRT_PLANNING_TIME, as
-    every successful one here does within a fraction of it; a query that needs the whole
-    budget could still end differently on a slower or busier machine."""
+    seeded by plan_seed. Reproducible whenever the query ends before RRT_PLANNING_TIME (the
+    experts' queries took 0.2-0.6 s each on a 2-core machine, results/planning); a query that
+    needs the whole budget could still end differently on a slower or busier machine."""
     _ompl_set_seed()(plan_seed(qpos, goals))
     return planner.plan_qpos_to_qpos(goals, qpos, time_step=dt, planning_time=RRT_PLANNING_TIME)
 
