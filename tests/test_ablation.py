@@ -107,31 +107,30 @@ def test_ablation_spec_errors_name_the_problem(tmp_path):
         sweep.load(spec)
 
 
-def test_spec_demo_perturbation_is_checked_and_reaches_the_demo_jobs(tmp_path):
-    good = _write(tmp_path, "g.toml", BASE.format(out=tmp_path / "g") +
-                  "demo_perturbation = { posture_std = 0.3, position_std = 0.02, rotation_std_deg = 5.0 }\n")
-    jobs = [j for j in sweep.plan(sweep.load(good)) if j.kind == "demos"]
-    assert jobs and all(j.args["perturbation"]["posture_std"] == 0.3 for j in jobs)
-    for body, message in {"{ posture_std = -1.0 }": "posture_std", "{ wobble = 1.0 }": "wobble"}.items():
-        bad = _write(tmp_path, "b.toml", BASE.format(out=tmp_path / "b") + f"demo_perturbation = {body}\n")
+def _spec_key_is_checked_and_carried(tmp_path, key, good, kind, carried, bad):
+    """A spec key: `good` (its TOML value) reaches every job of `kind` as `carried(job)`;
+    each bad value is refused at load with an error matching its message."""
+    spec = _write(tmp_path, f"{key}.toml", BASE.format(out=tmp_path / key) + f"{key} = {good}\n")
+    jobs = [j for j in sweep.plan(sweep.load(spec)) if j.kind == kind]
+    assert jobs and all(carried(j) for j in jobs)
+    for body, message in bad.items():
+        spec = _write(tmp_path, "bad.toml", BASE.format(out=tmp_path / "bad") + f"{key} = {body}\n")
         with pytest.raises(ValueError, match=message):
-            sweep.load(bad)
-    # demo_keyframe_views: checked, carried by the demo jobs
-    good = _write(tmp_path, "v.toml", BASE.format(out=tmp_path / "v") + "demo_keyframe_views = { count = 3 }\n")
-    jobs = [j for j in sweep.plan(sweep.load(good)) if j.kind == "demos"]
-    assert jobs and all(j.args["keyframe_views"] == {"count": 3} for j in jobs)
-    for body, message in {"{ count = 99 }": "keyframe views", "{ wobble = 1.0 }": "wobble"}.items():
-        bad = _write(tmp_path, "b.toml", BASE.format(out=tmp_path / "b") + f"demo_keyframe_views = {body}\n")
-        with pytest.raises(ValueError, match=message):
-            sweep.load(bad)
-    # train_overrides: checked against each method's config, carried by every training job
-    good = _write(tmp_path, "o.toml", BASE.format(out=tmp_path / "o") + 'train_overrides = { "training.rotation_weight" = 10.0 }\n')
-    jobs = [j for j in sweep.plan(sweep.load(good)) if j.kind == "train"]
-    assert jobs and all(j.args["overrides"] == {"training.rotation_weight": 10.0} for j in jobs)
-    for body, message in {'{ "training.no_such" = 1 }': "training.no_such", '{ "training.rotation_weight" = -1.0 }': "train_overrides"}.items():
-        bad = _write(tmp_path, "b.toml", BASE.format(out=tmp_path / "b") + f"train_overrides = {body}\n")
-        with pytest.raises(ValueError, match=message):
-            sweep.load(bad)
+            sweep.load(spec)
+
+
+def test_spec_demo_settings_and_train_overrides_are_checked_and_reach_their_jobs(tmp_path):
+    _spec_key_is_checked_and_carried(tmp_path, "demo_perturbation", "{ posture_std = 0.3, position_std = 0.02, rotation_std_deg = 5.0 }",
+                                     "demos", lambda j: j.args["perturbation"]["posture_std"] == 0.3,
+                                     {"{ posture_std = -1.0 }": "posture_std", "{ wobble = 1.0 }": "wobble"})
+    _spec_key_is_checked_and_carried(tmp_path, "demo_keyframe_views", "{ count = 3 }",
+                                     "demos", lambda j: j.args["keyframe_views"] == {"count": 3},
+                                     {"{ count = 99 }": "keyframe views", "{ wobble = 1.0 }": "wobble"})
+    # checked against each method's config, carried by every training job
+    _spec_key_is_checked_and_carried(tmp_path, "train_overrides", '{ "training.rotation_weight" = 10.0 }',
+                                     "train", lambda j: j.args["overrides"] == {"training.rotation_weight": 10.0},
+                                     {'{ "training.no_such" = 1 }': "training.no_such",
+                                      '{ "training.rotation_weight" = -1.0 }': "train_overrides"})
 
 
 def test_demos_recorded_with_other_perturbation_settings_are_refused(tmp_path):
