@@ -18,7 +18,7 @@ test-rust:
 	cargo test --release --manifest-path policy/Cargo.toml
 
 test-python:
-	$(VENV)/bin/python -m pytest -q tests
+	$(VENV)/bin/python -m pytest -q --durations=30 tests
 
 doctor: setup
 	$(VENV)/bin/harness doctor

@@ -80,6 +80,29 @@ def qvel(env) -> np.ndarray:
     return np.asarray(a.get_qvel(), dtype=np.float64) if a is not None else _np(robot.get_qvel())[0]
 
 
+ARM_JOINTS = 7  # the Panda's arm joints lead qpos and qvel; the two fingers follow
+
+_SPEED_LIMITS: dict[str, np.ndarray] = {}
+
+
+def arm_speed_limits(env) -> np.ndarray:
+    """The velocity limits (rad/s) of the arm joints, in qpos order, as the robot's URDF
+    declares them (the Panda's: 2.175 rad/s for joints 1-4, 2.61 for 5-7)."""
+    import xml.etree.ElementTree as ET
+
+    agent = env.unwrapped.agent
+    path = agent.urdf_path
+    names = [j.name for j in agent.robot.get_active_joints()][:ARM_JOINTS]
+    key = f"{path}:{','.join(names)}"
+    if key not in _SPEED_LIMITS:
+        declared = {j.get("name"): j.find("limit") for j in ET.parse(path).getroot().iter("joint")}
+        missing = [n for n in names if declared.get(n) is None or declared[n].get("velocity") is None]
+        if missing:
+            raise ValueError(f"{path}: no velocity limit for the arm joints {missing}")
+        _SPEED_LIMITS[key] = np.array([float(declared[n].get("velocity")) for n in names])
+    return _SPEED_LIMITS[key]
+
+
 def root_pose(env) -> np.ndarray:
     robot = env.unwrapped.agent.robot
     a = _physx(robot)

@@ -162,7 +162,7 @@ def run_keys(task: str, policy, checkpoint: str | None, keys: list[EpisodeKey], 
                 "failure_reason": res.failure_reason, "failure_detail": res.failure_detail[:2000],
                 "macro_steps": res.macro_steps, "control_steps": res.control_steps,
                 "policy_s": round(res.policy_s, 4), "physics_s": round(res.physics_s, 4), "render_s": round(res.render_s, 4),
-                "planner_s": round(res.planner_s, 4), "wall_s": round(res.wall_s, 4), "commit_id": commit, "machine": host,
+                "planner_s": round(res.planner_s, 4), "wall_s": round(res.wall_s, 4), "peak_arm_speed": round(res.peak_arm_speed, 4), "commit_id": commit, "machine": host,
             }
             store.append(results_path, row)
             if progress is not None:

@@ -15,6 +15,7 @@ from __future__ import annotations
 import dataclasses
 import time
 import traceback
+import zlib
 
 import numpy as np
 from scipy.spatial.transform import Rotation, Slerp
@@ -29,7 +30,14 @@ REACH_TOLERANCE = 0.005  # m: after a segment, hold its last pose until the TCP 
 MAX_CATCH_UP = 20  # control steps
 SETTLE_STEPS = 5  # control steps held after every segment (the arm stops)
 GRIP_SETTLE_STEPS = 10  # ... and after a segment that opens or closes the gripper (as the expert's Grip)
-FAILURE_REASONS = ("timeout", "planner_failed", "ik_failed", "sim_unstable", "policy_error", "harness_error")
+# The Panda's Cartesian velocity limits (Franka's published FCI limits for the end effector):
+# a segment whose waypoints, followed at 10 Hz, move the TCP faster ends the episode as
+# `safety_limit`, as the robot's controller would refuse it, so a success reached by
+# thrashing through the scene is not one. (How the executor joins the live TCP to a
+# segment's first waypoint is the executor's, not the policy's, and is not checked.)
+TCP_SPEED_LIMIT = 1.7  # m/s
+TCP_ROTATION_SPEED_LIMIT = 2.5  # rad/s
+FAILURE_REASONS = ("timeout", "planner_failed", "ik_failed", "sim_unstable", "safety_limit", "policy_error", "harness_error")
 LAG_LIMIT = 0.015  # m: while following a segment, hold a target the TCP trails by more than this ...
 MAX_LAG_HOLD = 4  # ... for up to this many extra control steps (the controller stalls on far targets)
 CONTACT_MOVE_M = 0.10  # act3d_planner: keyposes closer than this are reached by a straight line
@@ -41,6 +49,11 @@ class EpisodeKey:
     variation: int
     episode_index: int
     seed: int
+
+    def sampling_seed(self) -> int:
+        """The seed of a policy's sampling in this episode: a function of the scene (task,
+        variation, seed) only, so paired methods and reruns draw alike."""
+        return zlib.crc32(f"{self.task}:{self.variation}:{self.seed}".encode())
 
 
 @dataclasses.dataclass
@@ -133,6 +146,9 @@ class RustPolicy:
     def reset(self, env, key: EpisodeKey) -> None:
         feats, mask = self.encoder.encode(env.unwrapped.instruction)
         self.instruction = (feats, mask)
+        # the episode's own sampling stream: its rollout is the same alone, after other
+        # episodes, in any worker and in a resumed sweep
+        self.policy.reseed(key.sampling_seed())
 
     def act_recorded(self, sample: dict) -> np.ndarray:
         """The keypose predicted from a demo sample's recorded observation (harness.trace),
@@ -179,6 +195,7 @@ class EpisodeResult:
     render_s: float = 0.0
     planner_s: float = 0.0
     wall_s: float = 0.0
+    peak_arm_speed: float = 0.0  # the fastest arm joint speed measured, as a fraction of its limit
     frames: list = dataclasses.field(default_factory=list)  # (control step, rig observation) when recording
     states: list = dataclasses.field(default_factory=list)  # robot state per control step when recording
     macro_log: list = dataclasses.field(default_factory=list)  # per macro step when recording: its action and path
@@ -196,6 +213,18 @@ def check_macro_action(a: MacroAction) -> None:
             raise PolicyError(f"segment: expected (S, 8) finite values, got shape {s.shape}")
         if np.max(np.abs(np.linalg.norm(s[:, 3:7], axis=1) - 1)) > 1e-3:
             raise PolicyError("segment: quaternions are not unit")
+
+
+def check_segment_speed(segment: np.ndarray, control_step: int, hz: float = WAYPOINT_HZ) -> None:
+    """A `safety_limit` failure if following the segment's waypoints at `hz` needs a TCP
+    speed over the Panda's Cartesian limits somewhere along it."""
+    speed = np.linalg.norm(np.diff(segment[:, :3], axis=0), axis=1) * hz
+    turn = np.radians(control.rotation_angle_deg(segment[1:, 3:7], segment[:-1, 3:7])) * hz
+    i = int(np.argmax(np.maximum(speed / TCP_SPEED_LIMIT, turn / TCP_ROTATION_SPEED_LIMIT)))
+    if speed[i] > TCP_SPEED_LIMIT or turn[i] > TCP_ROTATION_SPEED_LIMIT:
+        raise EpisodeFailure("safety_limit", f"segment from waypoint {i} to {i + 1} commands {speed[i]:.2f} m/s, {turn[i]:.2f} rad/s at "
+                             f"{hz:g} Hz (the Panda's limits: {TCP_SPEED_LIMIT} m/s, {TCP_ROTATION_SPEED_LIMIT} rad/s), "
+                             f"macro step from control step {control_step}")
 
 
 def segment_targets(segment: np.ndarray, control_freq: float, hz: float = WAYPOINT_HZ) -> list[np.ndarray]:
@@ -227,6 +256,7 @@ class Executor:
         self.control_budget = control_budget or self.macro_budget * per_macro
         self.record_every = record_every
         self._planner = planner
+        self.speed_limits = control.arm_speed_limits(env)
 
     def observe(self, res: EpisodeResult, macro_step: int) -> dict:
         from harness.observation import rig_observation
@@ -259,6 +289,9 @@ class Executor:
         q = control.qpos(self.env)
         if not np.all(np.isfinite(q)):
             raise EpisodeFailure("sim_unstable", f"non-finite robot state after control step {res.control_steps}")
+        # measured, stored, not enforced: the experts' own moves pass the joint limits now and
+        # then (inverse-kinematics branch flips of the pose controller; results/executor_speed)
+        res.peak_arm_speed = max(res.peak_arm_speed, float(np.max(np.abs(control.qvel(self.env)[:control.ARM_JOINTS]) / self.speed_limits)))
         if success_of(info):
             res.success_once = True
         res.physics_s += time.perf_counter() - t
@@ -325,6 +358,7 @@ class Executor:
                 if action.segment is None:
                     targets = self.planned_targets(res, np.asarray(action.keypose, dtype=float))
                 else:
+                    check_segment_speed(np.asarray(action.segment, dtype=float), res.control_steps)
                     targets = segment_targets(np.asarray(action.segment, dtype=float), self.freq)
                 if self.record_every:
                     res.macro_log.append({"macro_step": res.macro_steps - 1, "control_step": res.control_steps,
@@ -357,7 +391,8 @@ class Executor:
             res.failure_reason = "harness_error"
             res.failure_detail = f"{type(e).__name__}: {e} | {traceback.format_exc(limit=3)[-600:]}"
         try:
-            res.success_at_end = bool(self.task.is_success())
+            # an episode stopped at a safety fault ends there, whatever the scene looks like
+            res.success_at_end = res.failure_reason != "safety_limit" and bool(self.task.is_success())
         except Exception:  # noqa: BLE001
             res.success_at_end = False
         res.success_once = res.success_once or res.success_at_end

@@ -36,7 +36,20 @@ def error_summary(errors: list[dict]) -> dict:
         "position_error_cm_p90": round(float(np.percentile(pos, 90)), 3),
         "rotation_error_deg_median": round(float(np.median(rot)), 2),
         "gripper_accuracy": round(float(np.mean([e["gripper_correct"] for e in errors])), 4),
+        **stage_summary(errors),
     }
+
+
+def stage_summary(errors: list[dict]) -> dict:
+    """Per ghost stage, the median distance of its best point from the target, over all
+    keyposes and over each episode's first (from the start state, where only the images
+    can place the target: the proprio is the same in every episode)."""
+    stages = [e["stage_position_errors_m"] for e in errors if e.get("stage_position_errors_m")]
+    if not stages:
+        return {}
+    first = [e["stage_position_errors_m"] for e in errors if e.get("stage_position_errors_m") and e["start"] == 0]
+    med = lambda rows: [round(float(v), 3) for v in np.median(np.array(rows) * 100.0, axis=0)]  # noqa: E731
+    return {"stage_position_error_cm_median": med(stages), "first_keypose_stage_position_error_cm_median": med(first) if first else None}
 
 
 def apply_override(cfg: dict, item: str) -> None:
@@ -70,6 +83,9 @@ def segment_summary(errors: list[dict]) -> dict:
         "segment_to_own_demo_cm_mean": round(float(np.mean(cm("to_own_demo_m"))), 3),
         "segment_to_nearest_demo_cm_mean": round(float(np.mean(cm("to_nearest_demo_m"))), 3),
         "first_segment_to_nearest_demo_cm_mean": round(float(np.mean(first)), 3) if len(first) else None,
+        # is it a path? the longest waypoint step, and path length over the demo segment's
+        "segment_max_step_cm_median": round(float(np.median(cm("max_step_m"))), 3),
+        "segment_path_length_ratio_median": round(float(np.median([e["path_length_ratio"] for e in errors])), 3),
     }
 
 
@@ -156,6 +172,10 @@ def describe_open_loop(s: dict) -> str:
     text = (f"{s['samples']} keyposes of {s['episodes']} episodes: position error median {s['position_error_cm_median']:.2f} cm, "
             f"p90 {s['position_error_cm_p90']:.2f} cm; rotation median {s['rotation_error_deg_median']:.1f} deg; "
             f"gripper accuracy {s['gripper_accuracy']:.2f}")
+    if s.get("stage_position_error_cm_median"):
+        text += "\nbest ghost point of stages 1/2/3 from the target, median: " + " / ".join(f"{v:.2f}" for v in s["stage_position_error_cm_median"]) + " cm"
+        if s.get("first_keypose_stage_position_error_cm_median"):
+            text += "; each episode's first keypose: " + " / ".join(f"{v:.2f}" for v in s["first_keypose_stage_position_error_cm_median"]) + " cm"
     if "keyframe_views" in s:
         v = s["keyframe_views"]
         text += (f"\nkeyframe views ({v['samples']} perturbed states): position error median {v['position_error_cm_median']:.2f} cm, "
@@ -166,7 +186,9 @@ def describe_open_loop(s: dict) -> str:
                  f"{s['segment_end_to_keypose_cm_p90']:.2f}); mean distance to the nearest demo segment "
                  f"{s['segment_to_nearest_demo_cm_mean']:.2f} cm, to its own {s['segment_to_own_demo_cm_mean']:.2f} cm"
                  + (f"; first segments (free moves) to the nearest demo {s['first_segment_to_nearest_demo_cm_mean']:.2f} cm"
-                    if s.get("first_segment_to_nearest_demo_cm_mean") is not None else ""))
+                    if s.get("first_segment_to_nearest_demo_cm_mean") is not None else "")
+                 + f"\nsegment shape: longest waypoint step median {s['segment_max_step_cm_median']:.2f} cm; path length "
+                 f"{s['segment_path_length_ratio_median']:.2f}x its demo segment's (median)")
     return text
 
 

@@ -51,7 +51,8 @@ def per_task(df):
          .agg(pl.col("success_once").sum().alias("k"), pl.len().alias("n"),
               pl.col("train_seed").n_unique().alias("seeds"),
               pl.col("failure_reason").drop_nulls().value_counts().alias("failures"),
-              pl.col("wall_s").mean().alias("s_per_episode"))
+              pl.col("wall_s").mean().alias("s_per_episode"),
+              pl.col("peak_arm_speed").cast(pl.Float64).max().alias("peak_arm_speed"))
          .sort(["task", "method", "camera"]))
     lo, hi = [], []
     for k, n in zip(g["k"], g["n"]):
@@ -229,13 +230,19 @@ def plots(pt, out: Path) -> list[str]:
 
 
 def failures_table(pt, label: str, cameras: bool) -> list[str]:
-    """Failure reasons and seconds per episode of every (task, method or arm[, camera])."""
+    """Failure reasons, seconds per episode and the peak arm joint speed (the fastest of any
+    episode, as a fraction of the joint's limit; over 1 is a safety fault) of every (task,
+    method or arm[, camera])."""
     cam = " camera |" if cameras else ""
-    lines = ["## Failures and time per task", "", f"| task | {label} |{cam} failures | s / episode |",
-             "| --- | --- |" + (" --- |" if cameras else "") + " --- | --- |"]
+    lines = ["## Failures and time per task", "", f"| task | {label} |{cam} failures | s / episode | peak arm speed / limit |",
+             "| --- | --- |" + (" --- |" if cameras else "") + " --- | --- | --- |"]
+
+    def num(v, fmt):
+        return "-" if v is None else format(v, fmt)
+
     for r in pt.iter_rows(named=True):
         lines.append(f"| {r['task']} | {r['method']} |" + (f" {r['camera']} |" if cameras else "")
-                     + f" {r['failures'] or '-'} | {'-' if r['s_per_episode'] is None else format(r['s_per_episode'], '.1f')} |")
+                     + f" {r['failures'] or '-'} | {num(r['s_per_episode'], '.1f')} | {num(r['peak_arm_speed'], '.2f')} |")
     return lines + [""]
 
 

@@ -35,6 +35,7 @@ COLUMNS = {
     "render_s": "REAL",
     "planner_s": "REAL",
     "wall_s": "REAL",
+    "peak_arm_speed": "REAL",  # the fastest arm joint speed of the episode / its limit
     "commit_id": "TEXT",
     "machine": "TEXT",
     "finished_at": "TEXT",
@@ -53,6 +54,11 @@ def connect(path: str | Path) -> sqlite3.Connection:
     con.execute("PRAGMA synchronous=FULL")
     cols = ", ".join(f"{k} {v}" for k, v in COLUMNS.items())
     con.execute(f"CREATE TABLE IF NOT EXISTS episodes ({cols}, PRIMARY KEY ({', '.join(KEY)}))")
+    # a store written before a nullable column existed gains it (its old rows read NULL)
+    have = {r[1] for r in con.execute("PRAGMA table_info(episodes)")}
+    for name, kind in COLUMNS.items():
+        if name not in have and "NOT NULL" not in kind:
+            con.execute(f"ALTER TABLE episodes ADD COLUMN {name} {kind}")
     return con
 
 

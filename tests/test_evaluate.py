@@ -51,6 +51,7 @@ def test_expert_policy_solves_through_the_executor_and_reruns_count_nothing_twic
     rows = store.rows(db)
     assert len(rows) == 2 and all(row["macro_steps"] >= 2 and row["control_steps"] > 50 for row in rows)
     assert all(row["render_s"] > 0 and row["physics_s"] > 0 for row in rows)
+    assert all(row["peak_arm_speed"] > 0 for row in rows)  # measured and stored (a fraction of the joints' limits)
     recorded = sorted(p.name for p in (tmp_path / "rec").iterdir())
     assert any(n.endswith(".mcap") for n in recorded) and any(n.endswith(".gif") for n in recorded)
     r = run("eval", "--task", TASK, "--method", "expert", "--episodes", "2", "--results", str(db), "--json")
@@ -104,9 +105,14 @@ def test_failures_are_recorded_with_their_reason(env, monkeypatch):
     import harness.control as control
 
     class Fixed(Raising):
+        """A segment from the TCP straight to a fixed pose."""
+
         def act(self, observation):
             p = np.array([0.0, 0.0, 0.3, 0.0, 1.0, 0.0, 0.0, 1.0])
-            return MacroAction(keypose=p, segment=np.repeat(p[None], 50, axis=0))
+            seg = np.repeat(p[None], 50, axis=0)
+            seg[:, :3] = np.linspace(observation["proprio"][:3], p[:3], 50)
+            seg[:, 3:7] = observation["proprio"][3:7]
+            return MacroAction(keypose=seg[-1], segment=seg)
 
     # the physics blows up in a control step: from then on the robot state (as harness.control
     # reads it, from PhysX) is NaN
@@ -119,6 +125,55 @@ def test_failures_are_recorded_with_their_reason(env, monkeypatch):
     monkeypatch.setattr(control, "ee_action", lambda *a: (_ for _ in ()).throw(ZeroDivisionError("bug")))
     r = Executor(env, Still(), macro_budget=2).run(key())
     assert r.failure_reason == "harness_error" and "ZeroDivisionError" in r.failure_detail
+
+
+class Thrashing(Raising):
+    """A segment whose waypoints jump 30 cm back and forth: what an untrained denoiser
+    returns. The door may well swing open; a real arm would fault first."""
+
+    def act(self, observation):
+        p = np.asarray(observation["proprio"], float)
+        seg = np.repeat(p[None], 50, axis=0)
+        seg[1::2, 1] += 0.3
+        return MacroAction(keypose=seg[-1], segment=seg)
+
+
+def test_a_segment_commanding_the_tcp_past_the_pandas_speed_limits_ends_the_episode_as_a_safety_fault(env):
+    r = Executor(env, Thrashing(), macro_budget=2).run(key())
+    assert r.failure_reason == "safety_limit", (r.failure_reason, r.failure_detail)
+    assert "waypoint 0 to 1 commands 3.00 m/s" in r.failure_detail and r.macro_steps == 1
+    assert not r.success_once and not r.success_at_end
+    # the same scene, the arm held still: no fault, the measured joint speeds far under the limits
+    r = Executor(env, Still(), macro_budget=1).run(key())
+    assert r.failure_reason == "timeout" and 0 <= r.peak_arm_speed < 0.5
+
+
+def test_segment_speed_limits_cover_translation_and_rotation():
+    from harness.evaluate import EpisodeFailure, check_segment_speed
+
+    a = np.array([0.3, 0.0, 0.4, 1.0, 0.0, 0.0, 0.0, 1.0])
+    line = lambda step: np.stack([a + [step * i, 0, 0, 0, 0, 0, 0, 0] for i in range(5)])  # noqa: E731
+    check_segment_speed(line(0.16), 0)  # 1.6 m/s at 10 Hz: within 1.7
+    with pytest.raises(EpisodeFailure, match="1.80 m/s"):
+        check_segment_speed(line(0.18), 0)
+    turn = lambda rad: np.stack([np.concatenate([a[:3], [np.cos(i * rad / 2), 0.0, 0.0, np.sin(i * rad / 2)], [1.0]]) for i in range(5)])  # noqa: E731
+    check_segment_speed(turn(0.24), 0)  # 2.4 rad/s: within 2.5
+    with pytest.raises(EpisodeFailure, match="2.60 rad/s"):
+        check_segment_speed(turn(0.26), 0)
+
+
+def test_a_store_written_before_a_column_existed_gains_it(tmp_path):
+    db = tmp_path / "old.sqlite"
+    con = sqlite3.connect(db)
+    old = {k: v for k, v in store.COLUMNS.items() if k != "peak_arm_speed"}
+    con.execute(f"CREATE TABLE episodes ({', '.join(f'{k} {v}' for k, v in old.items())}, PRIMARY KEY ({', '.join(store.KEY)}))")
+    row = {"task": TASK, "method": "expert", "checkpoint_hash": "expert", "camera": "default", "variation": 0,
+           "episode_index": 0, "seed": 1, "success_once": True, "success_at_end": True, "macro_steps": 3, "control_steps": 100}
+    con.execute(f"INSERT INTO episodes ({', '.join(row)}) VALUES ({', '.join('?' for _ in row)})", list(row.values()))
+    con.commit()
+    con.close()
+    store.append(db, dict(row, episode_index=1, seed=2, peak_arm_speed=0.4))
+    assert sorted((r["episode_index"], r["peak_arm_speed"]) for r in store.rows(db)) == [(0, None), (1, 0.4)]
 
 
 def test_store_rows_are_unique_and_merge_refuses_duplicates(tmp_path):

@@ -157,7 +157,11 @@ def test_cli_train_eval_keyposes_and_bench(demo_dir, tmp_path):
     assert s["validation"]["samples"] > 0 and s["validation"]["position_error_cm_median"] >= 0
     r = run("eval-keyposes", "--checkpoint", str(out), "--demos", str(demo_dir), "--json")
     assert r.returncode == 0, r.stderr[-3000:]
-    assert json.loads(r.stdout)["samples"] == s["validation"]["samples"]
+    k = json.loads(r.stdout)
+    assert k["samples"] == s["validation"]["samples"]
+    # per ghost stage, where its best point lands: three medians, over all keyposes and the first
+    assert len(k["stage_position_error_cm_median"]) == 3 and len(k["first_keypose_stage_position_error_cm_median"]) == 3
+    assert abs(k["stage_position_error_cm_median"][2] - k["position_error_cm_median"]) <= 1e-3  # the keypose is stage 3's best
     r = run("bench", "policy", "--preset", "smoke", "--repeats", "2", "--json")
     assert r.returncode == 0, r.stderr[-3000:]
     b = json.loads(r.stdout)
@@ -170,6 +174,7 @@ def test_cli_train_eval_keyposes_and_bench(demo_dir, tmp_path):
     assert r.returncode == 0, r.stderr[-3000:]
     v = json.loads(r.stdout)["validation"]
     assert v["segment_end_to_keypose_cm_median"] >= 0 and v["segment_to_nearest_demo_cm_mean"] <= v["segment_to_own_demo_cm_mean"]
+    assert v["segment_max_step_cm_median"] > 0 and v["segment_path_length_ratio_median"] > 0
     r = run("bench", "policy", "--preset", "smoke", "--method", "chained_diffuser", "--repeats", "1", "--json")
     assert r.returncode == 0 and json.loads(r.stdout)["median_s"]["denoising_s"] > 0, r.stderr[-2000:]
     # what is missing is said plainly

@@ -10,8 +10,8 @@ use crate::config::Config;
 use crate::laps::Laps;
 use crate::rng::Rng;
 
-/// Coarse tokens are at stride 8, fine tokens at stride 2 (MODEL.md, scene encoder 1).
-pub const COARSE_STRIDE: i64 = 8;
+/// Fine tokens are at stride 2 (MODEL.md, scene encoder 1); coarse tokens at
+/// `Config::coarse_stride`.
 pub const FINE_STRIDE: i64 = 2;
 
 /// Workspace box (m, world frame): min/max of the demo positions + a margin, stored in the
@@ -291,13 +291,15 @@ impl Fpn {
         Fpn { lateral, coarse_out: nn::conv2d(&p / "coarse_out", dim, dim, 3, three), fine_out: one(&p / "fine_out", dim) }
     }
 
-    /// The coarse map (N, F, h/8, w/8) and p4 (N, F, h/4, w/4), the stride-4 level that
-    /// the fine tokens upsample.
-    fn forward(&self, f: &[Tensor; 3]) -> (Tensor, Tensor) {
+    /// The coarse map (N, F, h/s, w/s) at `coarse_stride` s (the output convolution on the
+    /// stride-8 or the stride-4 level) and p4 (N, F, h/4, w/4), the stride-4 level that the
+    /// fine tokens upsample.
+    fn forward(&self, f: &[Tensor; 3], coarse_stride: i64) -> (Tensor, Tensor) {
         let p8 = self.lateral[2].forward(&f[2]);
         let s = f[1].size();
         let p4 = self.lateral[1].forward(&f[1]) + p8.upsample_nearest2d([s[2], s[3]], None, None);
-        (self.coarse_out.forward(&p8), p4)
+        let coarse = self.coarse_out.forward(if coarse_stride == 4 { &p4 } else { &p8 });
+        (coarse, p4)
     }
 
     /// Fine features (B, k, F) from the stride-2 backbone features (B, k, c2) of k tokens
@@ -372,8 +374,9 @@ pub struct LiftedPoints {
 }
 
 impl LiftedPoints {
-    /// Lift a batch: depth (B, C, H, W), intrinsics (B, C, 3, 3), camera_to_world (B, C, 4, 4).
-    pub fn of(depth: &Tensor, intrinsics: &Tensor, camera_to_world: &Tensor) -> LiftedPoints {
+    /// Lift a batch: depth (B, C, H, W), intrinsics (B, C, 3, 3), camera_to_world (B, C, 4, 4),
+    /// coarse tokens at `coarse_stride` pixels.
+    pub fn of(depth: &Tensor, intrinsics: &Tensor, camera_to_world: &Tensor, coarse_stride: i64) -> LiftedPoints {
         let s = depth.size();
         let (b, c, h, w) = (s[0], s[1], s[2], s[3]);
         let (xyz, valid) = unproject(&depth.view([b * c, h, w]), &intrinsics.view([b * c, 3, 3]), &camera_to_world.view([b * c, 4, 4]));
@@ -382,7 +385,7 @@ impl LiftedPoints {
             let n = c * (h / stride) * (w / stride);
             (lx.reshape([b, n, 3]), lv.reshape([b, n]))
         };
-        let (coarse_xyz, coarse_valid) = tokens(COARSE_STRIDE);
+        let (coarse_xyz, coarse_valid) = tokens(coarse_stride);
         let (fine_xyz, fine_valid) = tokens(FINE_STRIDE);
         LiftedPoints { coarse_xyz, coarse_valid, fine_xyz, fine_valid }
     }
@@ -620,6 +623,7 @@ pub struct Act3d {
     head1: nn::Linear,
     head2: nn::Linear,
     ncam: i64,
+    coarse_stride: i64,
     fine_tokens: i64,
     ball_radii: [f64; 2],
     label_temperatures: [f64; 3],
@@ -639,6 +643,7 @@ impl Act3d {
             head1: nn::linear(root / "rotation_gripper" / "0", f, f, Default::default()),
             head2: nn::linear(root / "rotation_gripper" / "1", f, 5, Default::default()),
             ncam: cfg.cameras.len() as i64,
+            coarse_stride: cfg.coarse_stride,
             fine_tokens: cfg.ghost.fine_tokens,
             ball_radii: cfg.ghost.ball_diameters.map(|d| d / 2.0),
             label_temperatures: cfg.ghost.label_temperatures,
@@ -648,7 +653,7 @@ impl Act3d {
     /// Encode a batch once per macro step: visual tokens with their lifted xyz, proprio and
     /// instruction tokens.
     pub fn encode(&self, obs: &ObservationBatch) -> Scene {
-        let lifted = LiftedPoints::of(&obs.depth, &obs.intrinsics, &obs.camera_to_world);
+        let lifted = LiftedPoints::of(&obs.depth, &obs.intrinsics, &obs.camera_to_world, self.coarse_stride);
         self.encode_lifted(&obs.images, lifted, &obs.proprio, &obs.instruction, &obs.instruction_mask, &mut Laps::off())
     }
 
@@ -666,7 +671,7 @@ impl Act3d {
         laps.lap("image normalisation");
         let features = self.backbone.forward(&images);
         laps.lap("backbone forward");
-        let (coarse, p4) = self.fpn.forward(&features); // (B*C, F, h/8, w/8), (B*C, F, h/4, w/4)
+        let (coarse, p4) = self.fpn.forward(&features, self.coarse_stride); // (B*C, F, h/s, w/s), (B*C, F, h/4, w/4)
         // token-major (B, C * h' * w', channels), tokens in the order (camera, row, column)
         let tokens = |t: &Tensor| {
             let s = t.size();
@@ -840,7 +845,7 @@ mod tests {
         let fpn = Fpn::new(vs.root() / "fpn", channels, f);
         let (h2, w2) = (16, 12); // a fine map of 16 x 12 per camera (images of 32 x 24)
         let feats = [rand(&[b * cams, 8, h2, w2]), rand(&[b * cams, 16, h2 / 2, w2 / 2]), rand(&[b * cams, 16, h2 / 4, w2 / 4])];
-        let (_, p4) = fpn.forward(&feats);
+        let (_, p4) = fpn.forward(&feats, 8);
         let full = fpn.fine_map(&feats[0], &p4); // (B*C, F, h2, w2)
         let full_tokens = full.permute([0, 2, 3, 1]).reshape([b, cams * h2 * w2, f]);
         let tokens = |t: &Tensor| {
@@ -869,8 +874,8 @@ mod tests {
         let pose = crate::geometry::Pose::from_parts("p", [0.1, -0.2, 0.8], [0.9, 0.1, -0.3, 0.2]).unwrap().to_matrix();
         let m: Vec<f32> = (0..4).flat_map(|r| (0..4).map(move |col| pose[(r, col)] as f32)).collect();
         let t = Tensor::from_slice(&m).view([1, 1, 4, 4]).repeat([b, c, 1, 1]);
-        let whole = LiftedPoints::of(&depth, &k, &t);
-        let singles: Vec<LiftedPoints> = (0..b).map(|i| LiftedPoints::of(&depth.narrow(0, i, 1), &k.narrow(0, i, 1), &t.narrow(0, i, 1))).collect();
+        let whole = LiftedPoints::of(&depth, &k, &t, 8);
+        let singles: Vec<LiftedPoints> = (0..b).map(|i| LiftedPoints::of(&depth.narrow(0, i, 1), &k.narrow(0, i, 1), &t.narrow(0, i, 1), 8)).collect();
         let cat = LiftedPoints::cat(&singles);
         let picked = cat.index_select(&Tensor::from_slice(&[2i64, 0]));
         for (a, b) in [(&whole.coarse_xyz, &cat.coarse_xyz), (&whole.fine_xyz, &cat.fine_xyz)] {

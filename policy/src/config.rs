@@ -192,6 +192,12 @@ pub struct Config {
     /// points a centimetre apart almost indistinguishable; 100 (centimetres) spans
     /// wavelengths from 6 cm to 200 m.
     pub rotary_position_scale: f64,
+    /// Pixels per coarse scene token (4 or 8): the tokens stage 1 and the diffuser attend
+    /// to. MODEL.md's stride 8 gives a 16x16 map per camera at 128 px, where the public
+    /// Act3D code takes its stride-4 FPN level at 128 px (32x32, as stride 8 gives at 256 px).
+    /// Checkpoints written before this field read 8.
+    #[serde(default = "coarse_stride_8")]
+    pub coarse_stride: i64,
     /// Instruction tokens (L) and their width (the frozen text encoder's: 384).
     pub instruction_tokens: i64,
     pub instruction_dim: i64,
@@ -201,6 +207,10 @@ pub struct Config {
     #[serde(default)]
     pub diffuser: Option<DiffuserConfig>,
     pub training: TrainConfig,
+}
+
+fn coarse_stride_8() -> i64 {
+    8
 }
 
 impl Config {
@@ -217,6 +227,7 @@ impl Config {
                 num_heads: 2,
                 num_layers: 1,
                 rotary_position_scale: 100.0,
+                coarse_stride: 8,
                 instruction_tokens: 32,
                 instruction_dim: 384,
                 backbone: BackboneConfig { channels: [8, 16, 16], weights: None, frozen: false },
@@ -250,6 +261,7 @@ impl Config {
                 num_heads: 4,
                 num_layers: 2,
                 rotary_position_scale: 100.0,
+                coarse_stride: 8,
                 instruction_tokens: 32,
                 instruction_dim: 384,
                 backbone: BackboneConfig { channels: [16, 32, 64], weights: None, frozen: false },
@@ -285,6 +297,7 @@ impl Config {
                 num_heads: 3,
                 num_layers: 2,
                 rotary_position_scale: 100.0,
+                coarse_stride: 8,
                 instruction_tokens: 32,
                 instruction_dim: 384,
                 backbone: BackboneConfig { channels: [32, 64, 128], weights: None, frozen: false },
@@ -406,7 +419,10 @@ impl Config {
             return err("cameras: at least one camera is needed".into());
         }
         if self.image_size < 16 || self.image_size % 8 != 0 {
-            return err(format!("image_size: must be a multiple of 8 and at least 16 (the coarse stride is 8), got {}", self.image_size));
+            return err(format!("image_size: must be a multiple of 8 and at least 16 (the backbone's deepest stride is 8), got {}", self.image_size));
+        }
+        if ![4, 8].contains(&self.coarse_stride) {
+            return err(format!("coarse_stride: 4 (the FPN's stride-4 level) or 8 (its stride-8 level), got {}", self.coarse_stride));
         }
         let f = self.embedding_dim;
         if f <= 0 || f % 6 != 0 {
@@ -510,5 +526,17 @@ mod tests {
         assert!(Config::preset("cpu", "bc").unwrap_err().to_string().contains("act3d_planner"));
         let text = Config::preset("cpu", "act3d_planner").unwrap().to_json().replace("\"num_layers\"", "\"layers\"");
         assert!(Config::from_json(&text).unwrap_err().to_string().contains("layers"));
+        c = Config::preset("cpu", "act3d_planner").unwrap();
+        c.coarse_stride = 2;
+        assert!(c.validate().unwrap_err().to_string().contains("coarse_stride"));
+    }
+
+    #[test]
+    fn a_config_written_before_coarse_stride_existed_reads_stride_8() {
+        let mut c = Config::preset("cpu", "act3d_planner").unwrap();
+        c.coarse_stride = 4;
+        let mut value: serde_json::Value = serde_json::from_str(&c.to_json()).unwrap();
+        value.as_object_mut().unwrap().remove("coarse_stride");
+        assert_eq!(Config::from_json(&value.to_string()).unwrap().coarse_stride, 8);
     }
 }

@@ -205,6 +205,9 @@ pub struct Policy {
     rng: std::cell::RefCell<Rng>,
 }
 
+/// The random stream of inference sampling (training's streams are others).
+const SAMPLING_STREAM: u64 = u64::MAX;
+
 impl Policy {
     /// A freshly initialised network (seeded by the config's training seed).
     pub fn untrained(config: Config, workspace: Workspace, device: Device) -> Result<Policy, PolicyError> {
@@ -227,7 +230,7 @@ impl Policy {
             init_from: None,
             last_losses: None,
         };
-        Ok(Policy { meta, vs, model, diffuser, inference_points, rng: std::cell::RefCell::new(Rng::new(seed, u64::MAX)) })
+        Ok(Policy { meta, vs, model, diffuser, inference_points, rng: std::cell::RefCell::new(Rng::new(seed, SAMPLING_STREAM)) })
     }
 
     pub fn load(dir: &Path) -> Result<Policy, PolicyError> {
@@ -350,6 +353,13 @@ impl Policy {
         Ok((actions, timings))
     }
 
+    /// Restart the sampling stream (ghost points, diffusion noise) from `seed`: an episode
+    /// that reseeds at its start gets the same actions whichever episodes ran before it
+    /// in this process.
+    pub fn reseed(&self, seed: u64) {
+        *self.rng.borrow_mut() = Rng::new(seed, SAMPLING_STREAM);
+    }
+
     pub fn act(&self, observation: &Observation) -> Result<KeyposeAction, PolicyError> {
         Ok(self.predict(&[observation])?.0.remove(0))
     }
@@ -363,6 +373,10 @@ pub struct KeyposeError {
     /// The sample's keyframe view (None: the recorded observation).
     pub view: Option<usize>,
     pub position_error_m: f64,
+    /// Per ghost stage, the distance of its best point from the target (empty without a
+    /// keypose head): which stage loses a keypose (stage 1 cannot be refined past the
+    /// balls of stages 2-3).
+    pub stage_position_errors_m: Vec<f64>,
     pub rotation_error_deg: f64,
     pub gripper_correct: bool,
 }
@@ -386,6 +400,7 @@ fn keypose_error(a: &KeyposeAction, s: &Sample) -> KeyposeError {
         start: s.start,
         view: s.view,
         position_error_m: (0..3).map(|i| (a.position[i] - k[i]).powi(2)).sum::<f64>().sqrt(),
+        stage_position_errors_m: a.ghosts.iter().filter_map(|g| g.positions.first()).map(|p| (0..3).map(|i| (p[i] - k[i]).powi(2)).sum::<f64>().sqrt()).collect(),
         rotation_error_deg: (2.0 * dot.acos()).to_degrees(),
         gripper_correct: (a.gripper > 0.5) == (k[7] > 0.5),
     }
@@ -403,6 +418,16 @@ pub struct SegmentError {
     pub to_own_demo_m: f64,
     /// Mean waypoint distance to the nearest demo segment of the whole dataset.
     pub to_nearest_demo_m: f64,
+    /// Whether the segment is a path at all: its longest step between waypoints (a demo's
+    /// steps a few mm to cm at 10 Hz; an untrained denoiser's jump tens of cm), and its
+    /// path length over its own demo segment's.
+    pub max_step_m: f64,
+    pub path_length_ratio: f64,
+}
+
+/// Position steps between consecutive waypoints (m).
+fn steps(seg: &[[f64; 8]]) -> impl Iterator<Item = f64> + '_ {
+    seg.windows(2).map(|w| ((w[1][0] - w[0][0]).powi(2) + (w[1][1] - w[0][1]).powi(2) + (w[1][2] - w[0][2]).powi(2)).sqrt())
 }
 
 fn mean_distance(a: &[[f64; 8]], b: &[[f64; 8]]) -> f64 {
@@ -420,6 +445,9 @@ fn segment_error(a: &KeyposeAction, s: &Sample, samples: &[Sample], has_keypose_
         end_to_keypose_m: ((last[0] - k[0]).powi(2) + (last[1] - k[1]).powi(2) + (last[2] - k[2]).powi(2)).sqrt(),
         to_own_demo_m: mean_distance(seg, &s.segment),
         to_nearest_demo_m: samples.iter().map(|d| mean_distance(seg, &d.segment)).fold(f64::INFINITY, f64::min),
+        max_step_m: steps(seg).fold(0.0, f64::max),
+        // a demo segment that stays put (a grip in place) has no length to compare with
+        path_length_ratio: steps(seg).sum::<f64>() / steps(&s.segment).sum::<f64>().max(1e-3),
     })
 }
 
@@ -606,5 +634,35 @@ mod tests {
         let mut bad = o.clone();
         bad.instruction_mask = vec![false; 32];
         assert!(p.act(&bad).err().unwrap().to_string().contains("instruction_mask"));
+    }
+
+    #[test]
+    fn reseeding_repeats_the_sampling_whatever_ran_before() {
+        let cfg = Config::preset("smoke", "chained_diffuser").unwrap();
+        let p = Policy::untrained(cfg.clone(), ws(), Device::Cpu).unwrap();
+        let o = synthetic_observation(&cfg);
+        p.reseed(7);
+        let first = p.act(&o).unwrap();
+        let other = p.act(&o).unwrap(); // the stream moved on: other ghost points, other noise
+        assert_ne!(first.segment, other.segment);
+        p.reseed(7);
+        let again = p.act(&o).unwrap();
+        assert_eq!((first.position, first.segment), (again.position, again.segment));
+    }
+
+    #[test]
+    fn coarse_tokens_at_stride_4_are_four_times_as_many_and_the_policy_acts() {
+        let mut cfg = tiny();
+        let o = synthetic_observation(&cfg);
+        let tokens = |cfg: &Config| {
+            let p = Policy::untrained(cfg.clone(), ws(), Device::Cpu).unwrap();
+            let scene = p.model.encode(&batch(&[&o], Device::Cpu));
+            assert!(ws().contains(p.act(&o).unwrap().position));
+            (scene.coarse.size()[1], scene.coarse_xyz.size()[1])
+        };
+        let (n8, x8) = tokens(&cfg);
+        cfg.coarse_stride = 4;
+        assert_eq!(tokens(&cfg), (4 * n8, 4 * x8));
+        assert_eq!(n8, cfg.cameras.len() as i64 * (cfg.image_size / 8).pow(2));
     }
 }

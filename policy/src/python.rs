@@ -535,6 +535,14 @@ impl PyPolicy {
         self.policy()?.set_inference_points(p).map_err(policy_error)
     }
 
+    /// Restart the policy's sampling (ghost points, diffusion noise) from `seed`; the
+    /// executor calls it at every episode start so an episode's actions do not depend on
+    /// the episodes before it.
+    fn reseed(&self, seed: u64) -> PyResult<()> {
+        self.policy()?.reseed(seed);
+        Ok(())
+    }
+
     /// The next keypose for one observation dict: images (ncam, H, W, 3) uint8, depth
     /// (ncam, H, W) float32 m, intrinsics (ncam, 3, 3), camera_to_world (ncam, 4, 4),
     /// proprio (8,), instruction_tokens (L, 384), instruction_mask (L,) bool.
@@ -552,7 +560,8 @@ fn segment_length(policy: &crate::policy::Policy) -> usize {
 /// Open-loop errors of a checkpoint on every sample of the demo folders, from one
 /// prediction pass: a dict with `method`, `keypose` (a list of dicts: episode, start,
 /// position_error_m, rotation_error_deg, gripper_correct) and `segment` (episode, start,
-/// end_to_keypose_m, to_own_demo_m, to_nearest_demo_m; None for act3d_planner).
+/// end_to_keypose_m, to_own_demo_m, to_nearest_demo_m, max_step_m, path_length_ratio; None
+/// for act3d_planner).
 #[pyfunction]
 #[pyo3(signature = (checkpoint, demos, ghost_points = None, batch_size = 8))]
 fn open_loop_errors<'py>(

@@ -215,6 +215,7 @@ fn init_from_keypose_checkpoint(policy: &mut Policy, dir: &Path, cfg: &Config, i
         && a.num_heads == b.num_heads
         && a.num_layers == b.num_layers
         && a.rotary_position_scale == b.rotary_position_scale
+        && a.coarse_stride == b.coarse_stride
         && a.instruction_tokens == b.instruction_tokens
         && a.instruction_dim == b.instruction_dim
         && a.backbone.channels == b.backbone.channels;
@@ -323,7 +324,7 @@ impl TrainSet {
         for chunk in observations.chunks(16) {
             let refs: Vec<&Observation> = chunk.iter().collect();
             let b = batch(&refs, Device::Cpu);
-            lifted.push(LiftedPoints::of(&b.depth, &b.intrinsics, &b.camera_to_world));
+            lifted.push(LiftedPoints::of(&b.depth, &b.intrinsics, &b.camera_to_world, cfg.coarse_stride));
             if keep_views {
                 depth.push(b.depth);
                 intrinsics.push(b.intrinsics);
@@ -396,14 +397,14 @@ const AUGMENT_STREAM: u64 = 0xA060_0000_0000_0000;
 
 /// `training.augment` applied to a batch (crate::augment): cropped views lifted anew,
 /// perturbed proprioception; targets untouched.
-fn augment_batch(b: &mut TrainRows, a: &AugmentConfig, rng: &mut Rng) {
+fn augment_batch(b: &mut TrainRows, a: &AugmentConfig, coarse_stride: i64, rng: &mut Rng) {
     if let Some(v) = &b.views {
         let s = v.depth.size();
         let (n, c, h, w) = (s[0], s[1], s[2], s[3]);
         let crops = augment::draw_crops(rng, (n * c) as usize, a.crop_scale);
         let (images, depth, intrinsics) = augment::crop_views(&b.images.view([n * c, h, w, 3]), &v.depth.view([n * c, h, w]), &v.intrinsics.view([n * c, 3, 3]), &crops);
         let depth = depth.view([n, c, h, w]);
-        b.lifted = LiftedPoints::of(&depth, &intrinsics.view([n, c, 3, 3]), &v.camera_to_world);
+        b.lifted = LiftedPoints::of(&depth, &intrinsics.view([n, c, 3, 3]), &v.camera_to_world, coarse_stride);
         b.images = images.view([n, c, h, w, 3]);
     }
     if a.perturbs_proprio() {
@@ -432,7 +433,7 @@ impl Trainer<'_> {
         let idx = batch_indices(cfg.training.seed, step, cfg.training.batch_size as usize, set.len());
         let mut b = set.batch(&idx, device);
         laps.lap("data assembly");
-        augment_batch(&mut b, &cfg.training.augment, &mut Rng::new(cfg.training.seed ^ AUGMENT_STREAM, step as u64));
+        augment_batch(&mut b, &cfg.training.augment, cfg.coarse_stride, &mut Rng::new(cfg.training.seed ^ AUGMENT_STREAM, step as u64));
         laps.lap("augmentation");
         let (target, seg) = (&b.keyposes, &b.segments);
         let mut rng = Rng::new(cfg.training.seed, step as u64);
