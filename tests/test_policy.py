@@ -256,6 +256,31 @@ def test_eval_record_and_trace_of_a_learned_policy_on_its_training_seed(demo_dir
     assert Path(info["contact_sheet"]).stat().st_size > 0
 
 
+def test_an_episode_rolls_out_the_same_alone_and_after_other_episodes(trained):
+    """The policy's sampling restarts from the episode's own seed: episode 1 after episode 0
+    in one process (a sweep's worker) predicts what it predicts alone (a resumed sweep)."""
+    from harness.evaluate import EpisodeKey, Executor, RustPolicy
+    from tasks import registry
+
+    out, _, _ = trained
+    env, _ = registry.make_env("close_door", obs_mode="rgb+depth+segmentation")
+
+    def keyposes(keys):
+        policy, seen = RustPolicy(str(out)), []
+        act = policy.act
+        policy.act = lambda obs: (lambda a: (seen.append(np.round(a.keypose, 6).tolist()), a)[1])(act(obs))
+        for k in keys:
+            seen.clear()
+            Executor(env, policy, macro_budget=2).run(k)
+        return seen
+
+    try:
+        first, second = (EpisodeKey("close_door", 0, i, i) for i in range(2))
+        assert keyposes([first, second]) == keyposes([second])
+    finally:
+        env.close()
+
+
 def test_augmented_training_runs_and_bad_augmentation_is_refused(demo_dir, tmp_path):
     cfg = smoke(4, log_every=2, checkpoint_every=4)
     cfg["training"]["augment"] = {"crop_scale": [0.8, 1.1], "proprio_position_std": 0.01, "proprio_rotation_std_deg": 3.0}
