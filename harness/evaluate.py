@@ -358,8 +358,9 @@ class Executor:
                 if action.segment is None:
                     targets = self.planned_targets(res, np.asarray(action.keypose, dtype=float))
                 else:
-                    check_segment_speed(np.asarray(action.segment, dtype=float), res.control_steps)
-                    targets = segment_targets(np.asarray(action.segment, dtype=float), self.freq)
+                    segment = np.asarray(action.segment, dtype=float)
+                    check_segment_speed(segment, res.control_steps)
+                    targets = segment_targets(segment, self.freq)
                 if self.record_every:
                     res.macro_log.append({"macro_step": res.macro_steps - 1, "control_step": res.control_steps,
                                           "keypose": np.asarray(action.keypose, float).tolist(),

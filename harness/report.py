@@ -231,7 +231,7 @@ def plots(pt, out: Path) -> list[str]:
 
 def failures_table(pt, label: str, cameras: bool) -> list[str]:
     """Failure reasons, seconds per episode and the peak arm joint speed (the fastest of any
-    episode, as a fraction of the joint's limit; over 1 is a safety fault) of every (task,
+    episode, as a fraction of the joint's URDF limit; measured, not enforced) of every (task,
     method or arm[, camera])."""
     cam = " camera |" if cameras else ""
     lines = ["## Failures and time per task", "", f"| task | {label} |{cam} failures | s / episode | peak arm speed / limit |",

@@ -399,8 +399,8 @@ fn keypose_error(a: &KeyposeAction, s: &Sample) -> KeyposeError {
         episode: s.episode.clone(),
         start: s.start,
         view: s.view,
-        position_error_m: (0..3).map(|i| (a.position[i] - k[i]).powi(2)).sum::<f64>().sqrt(),
-        stage_position_errors_m: a.ghosts.iter().filter_map(|g| g.positions.first()).map(|p| (0..3).map(|i| (p[i] - k[i]).powi(2)).sum::<f64>().sqrt()).collect(),
+        position_error_m: position_distance(&a.position, &k),
+        stage_position_errors_m: a.ghosts.iter().filter_map(|g| g.positions.first()).map(|p| position_distance(p, &k)).collect(),
         rotation_error_deg: (2.0 * dot.acos()).to_degrees(),
         gripper_correct: (a.gripper > 0.5) == (k[7] > 0.5),
     }
@@ -425,13 +425,18 @@ pub struct SegmentError {
     pub path_length_ratio: f64,
 }
 
+/// The distance (m) between the positions (first three values) of two poses.
+fn position_distance(a: &[f64], b: &[f64]) -> f64 {
+    (0..3).map(|i| (a[i] - b[i]).powi(2)).sum::<f64>().sqrt()
+}
+
 /// Position steps between consecutive waypoints (m).
 fn steps(seg: &[[f64; 8]]) -> impl Iterator<Item = f64> + '_ {
-    seg.windows(2).map(|w| ((w[1][0] - w[0][0]).powi(2) + (w[1][1] - w[0][1]).powi(2) + (w[1][2] - w[0][2]).powi(2)).sqrt())
+    seg.windows(2).map(|w| position_distance(&w[0], &w[1]))
 }
 
 fn mean_distance(a: &[[f64; 8]], b: &[[f64; 8]]) -> f64 {
-    let d: f64 = a.iter().zip(b).map(|(p, q)| ((p[0] - q[0]).powi(2) + (p[1] - q[1]).powi(2) + (p[2] - q[2]).powi(2)).sqrt()).sum();
+    let d: f64 = a.iter().zip(b).map(|(p, q)| position_distance(p, q)).sum();
     d / a.len().max(1) as f64
 }
 
@@ -442,7 +447,7 @@ fn segment_error(a: &KeyposeAction, s: &Sample, samples: &[Sample], has_keypose_
     Some(SegmentError {
         episode: s.episode.clone(),
         start: s.start,
-        end_to_keypose_m: ((last[0] - k[0]).powi(2) + (last[1] - k[1]).powi(2) + (last[2] - k[2]).powi(2)).sqrt(),
+        end_to_keypose_m: position_distance(&last, &k),
         to_own_demo_m: mean_distance(seg, &s.segment),
         to_nearest_demo_m: samples.iter().map(|d| mean_distance(seg, &d.segment)).fold(f64::INFINITY, f64::min),
         max_step_m: steps(seg).fold(0.0, f64::max),
