@@ -36,8 +36,22 @@ def error_summary(errors: list[dict]) -> dict:
         "position_error_cm_p90": round(float(np.percentile(pos, 90)), 3),
         "rotation_error_deg_median": round(float(np.median(rot)), 2),
         "gripper_accuracy": round(float(np.mean([e["gripper_correct"] for e in errors])), 4),
+        "position_error_cm_median_by_keypose": by_keypose(errors, pos),
         **stage_summary(errors),
     }
+
+
+def by_keypose(errors: list[dict], pos_cm: np.ndarray) -> list[float]:
+    """The median position error (cm) of each episode's 1st, 2nd, ... keypose (the rank of
+    a sample's start step among its episode's; a keyframe's views share its rank): which
+    keypose of the chain a head loses, e.g. push_button's 2nd, the first the images must
+    place (its 1st is the grip at the start pose)."""
+    starts: dict[str, list[int]] = {}
+    for e in errors:
+        starts.setdefault(e["episode"], []).append(e["start"])
+    rank = {ep: {s: i for i, s in enumerate(sorted(set(v)))} for ep, v in starts.items()}
+    ranks = np.array([rank[e["episode"]][e["start"]] for e in errors])
+    return [round(float(np.median(pos_cm[ranks == r])), 3) for r in range(int(ranks.max()) + 1)] if len(errors) else []
 
 
 def stage_summary(errors: list[dict]) -> dict:
@@ -152,12 +166,13 @@ def train(args) -> int:
     return 0
 
 
-def open_loop_summary(checkpoint: str, demos: list[str], ghost_points=None) -> tuple[dict, dict]:
+def open_loop_summary(checkpoint: str, demos: list[str], ghost_points=None, sampling_steps=None) -> tuple[dict, dict]:
     """Keypose (and segment) error summary of a checkpoint on demo samples, and the raw
-    per-sample errors, from one prediction pass."""
+    per-sample errors, from one prediction pass (segments by DDIM in `sampling_steps` steps
+    when given)."""
     import chained_policy as cp
 
-    raw = cp.open_loop_errors(checkpoint, demos, ghost_points=ghost_points)
+    raw = cp.open_loop_errors(checkpoint, demos, ghost_points=ghost_points, sampling_steps=sampling_steps)
     recorded = [e for e in raw["keypose"] if e["view"] is None]
     views = [e for e in raw["keypose"] if e["view"] is not None]
     s = error_summary(recorded)
@@ -195,7 +210,7 @@ def describe_open_loop(s: dict) -> str:
 def eval_keyposes(args) -> int:
     """Open-loop errors on demo samples: keyposes, and segments for methods that have them."""
     try:
-        s, raw = open_loop_summary(args.checkpoint, args.demos, ghost_points=args.ghost_points)
+        s, raw = open_loop_summary(args.checkpoint, args.demos, ghost_points=args.ghost_points, sampling_steps=args.sampling_steps)
     except (ValueError, OSError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
@@ -251,6 +266,11 @@ def bench_policy(args) -> int:
         source = "untrained"
     if args.ghost_points:
         policy.ghost_points = args.ghost_points
+    if args.sampling_steps is not None:
+        try:
+            policy.sampling_steps = args.sampling_steps
+        except ValueError as e:
+            raise SystemExit(f"error: --sampling-steps {args.sampling_steps}: {e}")
     obs = synthetic_observation(len(policy.cameras), policy.image_size)
     policy.act(obs)  # warm-up: first-call allocations and kernel selection
     runs = []
@@ -265,6 +285,7 @@ def bench_policy(args) -> int:
         "cameras": len(policy.cameras),
         "image_size": policy.image_size,
         "ghost_points": policy.ghost_points,
+        "sampling_steps": policy.sampling_steps if policy.meta["config"].get("diffuser") else None,
         "repeats": args.repeats,
         "torch_threads": torch.get_num_threads(),
         "median_s": {k: round(v, 5) for k, v in median.items()},

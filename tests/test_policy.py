@@ -147,6 +147,17 @@ def test_bad_observations_raise_exceptions_that_name_the_problem(demo_dir, train
         cp.validate_config(dict(cp.default_config("cpu"), num_heads=5))
 
 
+def test_keypose_errors_by_rank_in_the_episode_chain():
+    from harness.policy_cli import error_summary
+
+    e = lambda ep, start, cm, view=None: {"episode": ep, "start": start, "position_error_m": cm / 100, "view": view,  # noqa: E731
+                                          "rotation_error_deg": 0.0, "gripper_correct": True}
+    errors = [e("a", 0, 1.0), e("a", 40, 5.0), e("a", 40, 7.0, view=0), e("a", 90, 2.0),
+              e("b", 0, 3.0), e("b", 30, 9.0), e("b", 70, 4.0)]
+    # ranks: a's starts 0/40/90 and b's 0/30/70; a's view at 40 shares its keyframe's rank
+    assert error_summary(errors)["position_error_cm_median_by_keypose"] == [2.0, 7.0, 3.0]
+
+
 def test_cli_train_eval_keyposes_and_bench(demo_dir, tmp_path):
     out = tmp_path / "cli"
     r = run("train", "--task", "close_door", "--method", "act3d_planner", "--preset", "smoke", "--demos", str(demo_dir),
@@ -162,6 +173,7 @@ def test_cli_train_eval_keyposes_and_bench(demo_dir, tmp_path):
     # per ghost stage, where its best point lands: three medians, over all keyposes and the first
     assert len(k["stage_position_error_cm_median"]) == 3 and len(k["first_keypose_stage_position_error_cm_median"]) == 3
     assert abs(k["stage_position_error_cm_median"][2] - k["position_error_cm_median"]) <= 1e-3  # the keypose is stage 3's best
+    assert len(k["position_error_cm_median_by_keypose"]) >= 2  # close_door's chain has several keyposes
     r = run("bench", "policy", "--preset", "smoke", "--repeats", "2", "--json")
     assert r.returncode == 0, r.stderr[-3000:]
     b = json.loads(r.stdout)
@@ -177,6 +189,16 @@ def test_cli_train_eval_keyposes_and_bench(demo_dir, tmp_path):
     assert v["segment_max_step_cm_median"] > 0 and v["segment_path_length_ratio_median"] > 0
     r = run("bench", "policy", "--preset", "smoke", "--method", "chained_diffuser", "--repeats", "1", "--json")
     assert r.returncode == 0 and json.loads(r.stdout)["median_s"]["denoising_s"] > 0, r.stderr[-2000:]
+    # the same weights sampled by DDIM in a few steps: segments open loop and latency
+    r = run("eval-keyposes", "--checkpoint", str(tmp_path / "cd"), "--demos", str(demo_dir), "--sampling-steps", "4", "--json")
+    assert r.returncode == 0, r.stderr[-3000:]
+    d = json.loads(r.stdout)
+    assert d["segment_max_step_cm_median"] > 0 and d["samples"] == v["samples"]
+    r = run("bench", "policy", "--preset", "smoke", "--method", "chained_diffuser", "--sampling-steps", "4", "--repeats", "1", "--json")
+    assert r.returncode == 0 and json.loads(r.stdout)["sampling_steps"] == 4, r.stderr[-2000:]
+    for bad in ("1", "1000"):
+        r = run("bench", "policy", "--preset", "smoke", "--method", "chained_diffuser", "--sampling-steps", bad, "--repeats", "1")
+        assert r.returncode != 0 and "sampling_steps" in r.stderr, r.stderr[-2000:]
     # what is missing is said plainly
     r = run("train", "--task", "no_such_task", "--method", "act3d_planner", "--out", str(tmp_path / "y"))
     assert r.returncode == 2 and "unknown task" in r.stderr
@@ -294,3 +316,12 @@ def test_augmented_training_runs_and_bad_augmentation_is_refused(demo_dir, tmp_p
         c["training"]["augment"] = {**cfg["training"]["augment"], **bad}
         with pytest.raises(ValueError, match=word):
             cp.validate_config(c)
+    for bad in (-0.1, 1.5, float("nan")):
+        c = smoke(4)
+        c["training"]["segment_share"] = bad
+        with pytest.raises(ValueError, match="training.segment_share"):
+            cp.validate_config(c)
+    c = smoke(4)
+    c["ghost"]["ball_diameters"][1] = float("inf")
+    with pytest.raises(ValueError, match=r"ghost.ball_diameters\[1\] is not a finite number"):
+        cp.validate_config(c)

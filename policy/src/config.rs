@@ -89,6 +89,25 @@ pub struct DiffuserConfig {
     pub keypose_steps: i64,
     pub diffusion_weight: f64,
     pub gripper_weight: f64,
+    /// How segments are sampled from the trained network: `ddpm` (the paper's ancestral
+    /// sampler, every one of the K steps) or `ddim` (Song et al. 2021: a deterministic
+    /// sampler over `sampling_steps` of the K steps, the same network). Checkpoints written
+    /// before it existed load as `ddpm`.
+    #[serde(default)]
+    pub sampler: Sampler,
+    /// Steps the `ddim` sampler takes (2..=K, evenly spaced over the K training steps); null
+    /// for `ddpm`, which takes all K.
+    #[serde(default)]
+    pub sampling_steps: Option<i64>,
+}
+
+/// The sampler of a trained denoiser (`DiffuserConfig::sampler`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Sampler {
+    #[default]
+    Ddpm,
+    Ddim,
 }
 
 impl DiffuserConfig {
@@ -113,6 +132,8 @@ impl DiffuserConfig {
             keypose_steps,
             diffusion_weight: 1.0,
             gripper_weight: 0.1,
+            sampler: Sampler::Ddpm,
+            sampling_steps: None,
         }
     }
 }
@@ -135,6 +156,12 @@ pub struct TrainConfig {
     /// load as "off").
     #[serde(default)]
     pub augment: AugmentConfig,
+    /// Fraction of each batch drawn from the samples whose segment trains the denoiser
+    /// (recorded keyframes, not keyframe views), the rest from all samples: with keyframe
+    /// views most samples are keypose-only and a plain batch carries few segments. 0: one
+    /// permutation of all samples (checkpoints written before it existed load as 0).
+    #[serde(default)]
+    pub segment_share: f64,
 }
 
 /// Training-time augmentation of each batch (crate::augment), drawn per sample and view from
@@ -250,6 +277,7 @@ impl Config {
                     rotation_weight: 1.0,
                     gripper_weight: 1.0,
                     augment: AugmentConfig::default(),
+                    segment_share: 0.0,
                 },
             },
             "cpu" => Config {
@@ -284,6 +312,7 @@ impl Config {
                     rotation_weight: 1.0,
                     gripper_weight: 1.0,
                     augment: AugmentConfig::default(),
+                    segment_share: 0.0,
                 },
             },
             "paper" => Config {
@@ -320,6 +349,7 @@ impl Config {
                     rotation_weight: 1.0,
                     gripper_weight: 1.0,
                     augment: AugmentConfig::default(),
+                    segment_share: 0.0,
                 },
             },
             other => return Err(ConfigError(format!("unknown preset '{other}'; presets: {}", PRESETS.join(", ")))),
@@ -472,6 +502,16 @@ impl Config {
             if d.segment_length < 2 || d.denoising_steps < 2 || d.num_layers <= 0 || d.keypose_steps < 0 {
                 return err("diffuser: segment_length and denoising_steps must be >= 2, num_layers > 0, keypose_steps >= 0".into());
             }
+            match (d.sampler, d.sampling_steps) {
+                (Sampler::Ddpm, None) => {}
+                (Sampler::Ddpm, Some(n)) => {
+                    return err(format!("diffuser.sampling_steps: the ddpm sampler takes all {} steps; got {n} (set it to null, or diffuser.sampler to \"ddim\")", d.denoising_steps));
+                }
+                (Sampler::Ddim, Some(n)) if (2..=d.denoising_steps).contains(&n) => {}
+                (Sampler::Ddim, other) => {
+                    return err(format!("diffuser.sampling_steps: the ddim sampler needs a step count in 2..={} (diffuser.denoising_steps), got {other:?}", d.denoising_steps));
+                }
+            }
             if d.prediction_type != PredictionType::Sample && self.method == "act3d_regression" {
                 return err("diffuser.prediction_type: act3d_regression regresses the segment in one pass: use \"sample\"".into());
             }
@@ -485,6 +525,9 @@ impl Config {
         }
         if !(t.rotation_weight.is_finite() && t.rotation_weight >= 0.0) || !(t.gripper_weight.is_finite() && t.gripper_weight >= 0.0) {
             return err(format!("training: rotation_weight and gripper_weight must be finite and >= 0, got {} and {}", t.rotation_weight, t.gripper_weight));
+        }
+        if !(t.segment_share.is_finite() && (0.0..=1.0).contains(&t.segment_share)) {
+            return err(format!("training.segment_share: a fraction of the batch in [0, 1], got {}", t.segment_share));
         }
         let a = &t.augment;
         let [lo, hi] = a.crop_scale;

@@ -10,8 +10,8 @@
 use tch::{nn, nn::Module, Kind, Tensor};
 
 use crate::act3d::{Attention, Rotary3d, Scene, Tokens, Workspace};
-use crate::config::{Config, DiffuserConfig};
-use crate::diffusion::{sinusoidal, ChannelSchedules, NoiseSchedule, PredictionType};
+use crate::config::{Config, DiffuserConfig, Sampler};
+use crate::diffusion::{sampling_schedule, sinusoidal, ChannelSchedules, NoiseSchedule, PredictionType};
 use crate::rng::Rng;
 
 /// Channels of a diffused pose: normalised xyz (3) + 6D rotation (6).
@@ -305,8 +305,8 @@ impl Denoiser {
         (mse, gripper)
     }
 
-    /// Sample segments: K ancestral DDPM steps (Eq. 5) from x_K ~ N(0, I), or one pass for
-    /// the regression baseline. Returns x0 (B, S, 9) normalised and gripper probabilities (B, S).
+    /// Sample segments: K ancestral DDPM steps (Eq. 5) from x_K ~ N(0, I), or the config's
+    /// `sampling_steps` deterministic DDIM steps, or one pass for the regression baseline. Returns x0 (B, S, 9) normalised and gripper probabilities (B, S).
     pub fn sample(&self, rng: &mut Rng, ctx: &DiffusionContext, ws: &Workspace, regression: bool, known: &KnownEnds) -> (Tensor, Tensor) {
         let (b, s) = (ctx.batch, self.cfg.segment_length);
         let dev = ctx.mask.device();
@@ -319,14 +319,24 @@ impl Denoiser {
         }
         let mut x = known.apply(&Self::normal(rng, [b, s, POSE_CHANNELS], dev));
         let mut grip = Tensor::zeros([b, s], (Kind::Float, dev));
-        for t in (0..k).rev() {
+        let steps: Vec<usize> = match (self.cfg.sampler, self.cfg.sampling_steps) {
+            (Sampler::Ddim, Some(n)) => sampling_schedule(k, n as usize),
+            _ => (0..k).rev().collect(),
+        };
+        for (i, &t) in steps.iter().enumerate() {
             let out = self.forward(ctx, &x, &self.steps_tensor(&vec![t; b as usize], dev), ws);
             let mut x0 = self.schedules.x0_from_prediction(&x, &out.narrow(2, 0, POSE_CHANNELS), t, self.cfg.prediction_type);
             if self.cfg.clip_sample {
                 x0 = x0.clamp(-1.0, 1.0);
             }
-            let z = if t > 0 { Self::normal(rng, [b, s, POSE_CHANNELS], dev) } else { x.zeros_like() };
-            x = known.apply(&self.schedules.step(&x, &x0, t, &z));
+            let next = match self.cfg.sampler {
+                Sampler::Ddpm => {
+                    let z = if t > 0 { Self::normal(rng, [b, s, POSE_CHANNELS], dev) } else { x.zeros_like() };
+                    self.schedules.step(&x, &x0, t, &z)
+                }
+                Sampler::Ddim => self.schedules.ddim_step(&x, &x0, t, steps.get(i + 1).copied()),
+            };
+            x = known.apply(&next);
             if t == 0 {
                 grip = out.select(2, POSE_CHANNELS).sigmoid();
             }

@@ -156,6 +156,37 @@ impl ChannelSchedules {
     }
 }
 
+impl ChannelSchedules {
+    /// One deterministic DDIM step (Song et al. 2021, Eq. 12 with sigma = 0) from x_t to
+    /// x_s for s < t (`s` None: to the clean sample, which is x0_hat): the noise implied by
+    /// x0_hat at t, eps = (x_t - sqrt(ab_t) x0_hat) / sqrt(1 - ab_t), then
+    /// x_s = sqrt(ab_s) x0_hat + sqrt(1 - ab_s) eps. Per channel group, each with its own
+    /// schedule.
+    pub fn ddim_step(&self, x_t: &Tensor, x0_hat: &Tensor, t: usize, s: Option<usize>) -> Tensor {
+        let Some(s) = s else { return x0_hat.shallow_clone() };
+        let b = x_t.size()[0] as usize;
+        let c = x_t.size()[2];
+        let dev = x_t.device();
+        let (ts, ss) = (vec![t; b], vec![s; b]);
+        let a_t = self.per_channel(&ts, c, |q, i| q.alpha_bars[i].sqrt()).to_device(dev);
+        let n_t = self.per_channel(&ts, c, |q, i| (1.0 - q.alpha_bars[i]).sqrt()).to_device(dev);
+        let a_s = self.per_channel(&ss, c, |q, i| q.alpha_bars[i].sqrt()).to_device(dev);
+        let n_s = self.per_channel(&ss, c, |q, i| (1.0 - q.alpha_bars[i]).sqrt()).to_device(dev);
+        let eps = (x_t - x0_hat * a_t) / n_t;
+        x0_hat * a_s + eps * n_s
+    }
+}
+
+/// The `n` steps a few-step sampler visits out of `k`, from the noisiest down: evenly
+/// spaced over 0..k, always including k - 1 and 0.
+pub fn sampling_schedule(k: usize, n: usize) -> Vec<usize> {
+    assert!(n >= 2 && n <= k, "sampling steps {n} must be in 2..={k}");
+    let mut steps: Vec<usize> = (0..n).map(|i| ((i * (k - 1)) as f64 / (n - 1) as f64).round() as usize).collect();
+    steps.dedup();
+    steps.reverse();
+    steps
+}
+
 /// Sinusoidal embedding (B,) -> (B, dim) of a step or index (the transformer's).
 pub fn sinusoidal(values: &Tensor, dim: i64) -> Tensor {
     let half = dim / 2;
@@ -262,6 +293,86 @@ mod tests {
             assert!((m - mu[c]).abs() < 0.05 * mu[c].abs() + 4.0 * se, "channel {c}: mean {m} vs target {}", mu[c]);
             assert!((s / sd[c] - 1.0).abs() < 0.16, "channel {c}: std {s} vs target {}", sd[c]);
         }
+    }
+
+    #[test]
+    fn sampling_schedule_spans_the_training_steps() {
+        assert_eq!(sampling_schedule(100, 10), vec![99, 88, 77, 66, 55, 44, 33, 22, 11, 0]);
+        assert_eq!(sampling_schedule(100, 100), (0..100).rev().collect::<Vec<_>>());
+        assert_eq!(sampling_schedule(10, 2), vec![9, 0]);
+        let s = sampling_schedule(100, 7);
+        assert!(s.len() == 7 && s.windows(2).all(|w| w[0] > w[1]) && s[0] == 99 && s[6] == 0);
+    }
+
+    /// DDIM with the exact noise predictor of a Gaussian target N(mu, sd^2), started from the
+    /// true marginal at the noisiest step: deterministic (the same start gives the same
+    /// sample), the mean is mu at any number of steps (E[x0_hat] = mu at every step), and the
+    /// spread is the one the exact linear recursion of its update gives. That spread is
+    /// short of sd, the more so the fewer the steps (a first-order solver of the probability
+    /// flow): at 10 steps 0.88 sd for `scaled_linear` and 0.61 sd for `squaredcos_cap_v2`,
+    /// at 100 steps 0.99 and 0.93. Few-step samples lean towards the conditional mean.
+    #[test]
+    fn ddim_with_a_perfect_noise_predictor_keeps_the_targets_mean_in_few_steps() {
+        let sched = ChannelSchedules {
+            position: NoiseSchedule::new(BetaSchedule::ScaledLinear, 100),
+            rotation: NoiseSchedule::new(BetaSchedule::SquaredcosCapV2, 100),
+            split: 1,
+        };
+        let (mu, sd) = ([0.3f64, -0.5], [0.2f64, 0.1]);
+        let n = 4000i64;
+        let ab = |t: usize| [sched.position.alpha_bars[t], sched.rotation.alpha_bars[t]];
+        let mut rng = Rng::new(12, 0);
+        let z: Vec<f32> = (0..n * 2).map(|_| rng.normal() as f32).collect();
+        let mut spread = Vec::new();
+        for sampling_steps in [10usize, 100] {
+            let steps = sampling_schedule(100, sampling_steps);
+            let t0 = steps[0];
+            let start: Vec<f32> = (0..(n * 2) as usize)
+                .map(|i| {
+                    let (c, a) = (i % 2, ab(t0)[i % 2]);
+                    (a.sqrt() * mu[c] + (a * sd[c] * sd[c] + 1.0 - a).sqrt() * z[i] as f64) as f32
+                })
+                .collect();
+            let run = || {
+                let mut x = Tensor::from_slice(&start).view([n, 1, 2]);
+                let mu_t = Tensor::from_slice(&mu.map(|v| v as f32)).view([1, 1, 2]);
+                for (i, &t) in steps.iter().enumerate() {
+                    let a = Tensor::from_slice(&ab(t).map(|v| v.sqrt() as f32)).view([1, 1, 2]);
+                    let b = Tensor::from_slice(&ab(t).map(|v| (1.0 - v).sqrt() as f32)).view([1, 1, 2]);
+                    let var = Tensor::from_slice(&[0, 1].map(|c| (ab(t)[c] * sd[c] * sd[c] + 1.0 - ab(t)[c]) as f32)).view([1, 1, 2]);
+                    let eps = &b * (&x - &a * &mu_t) / var;
+                    let x0 = sched.x0_from_prediction(&x, &eps, t, PredictionType::Epsilon);
+                    x = sched.ddim_step(&x, &x0, t, steps.get(i + 1).copied());
+                }
+                x
+            };
+            let (x, again) = (run(), run());
+            assert_eq!(f64::try_from((&x - &again).abs().max()).unwrap(), 0.0, "DDIM draws no noise");
+            // the exact recursion: x_s - a_s mu = c (x_t - a_t mu), c = (a_s a_t sd^2 + n_s n_t) / V_t; last step x0_hat
+            let mut row = [0.0f64; 2];
+            for c in 0..2 {
+                let mut scale = 1.0f64;
+                for (i, &t) in steps.iter().enumerate() {
+                    let (a_t, n_t) = (ab(t)[c].sqrt(), (1.0 - ab(t)[c]).sqrt());
+                    let v_t = a_t * a_t * sd[c] * sd[c] + n_t * n_t;
+                    let (a_s, n_s) = match steps.get(i + 1) {
+                        Some(&s) => (ab(s)[c].sqrt(), (1.0 - ab(s)[c]).sqrt()),
+                        None => (1.0, 0.0),
+                    };
+                    scale *= (a_s * a_t * sd[c] * sd[c] + n_s * n_t) / v_t;
+                }
+                let want_sd = scale * (ab(t0)[c] * sd[c] * sd[c] + 1.0 - ab(t0)[c]).sqrt();
+                let xc = x.select(2, c as i64);
+                let (m, s) = (f64::try_from(xc.mean(Kind::Float)).unwrap(), f64::try_from(xc.std(true)).unwrap());
+                assert!((m - mu[c]).abs() < 4.0 * s / (n as f64).sqrt() + 1e-4, "{sampling_steps} steps, channel {c}: mean {m} vs {}", mu[c]);
+                assert!((s / want_sd - 1.0).abs() < 0.05, "{sampling_steps} steps, channel {c}: sd {s} vs the recursion's {want_sd}");
+                row[c] = want_sd / sd[c];
+            }
+            spread.push(row);
+        }
+        let [few, all] = [spread[0], spread[1]];
+        assert!((few[0] - 0.878).abs() < 0.01 && (few[1] - 0.612).abs() < 0.01, "10 steps: {few:?}");
+        assert!(all[0] > 0.98 && all[1] > 0.92 && all[0] > few[0] && all[1] > few[1], "100 steps: {all:?}");
     }
 
     #[test]

@@ -272,6 +272,23 @@ impl Policy {
         Ok(())
     }
 
+    /// The denoiser's sampler at inference: None for the paper's DDPM over all K steps,
+    /// Some(n) for n deterministic DDIM steps (2..=K). The same weights either way.
+    pub fn set_sampling_steps(&mut self, steps: Option<i64>) -> Result<(), PolicyError> {
+        let Some(d) = self.diffuser.as_mut() else {
+            return Err(PolicyError::Input(format!("sampling_steps: a {} checkpoint has no denoiser", self.meta.config.method)));
+        };
+        let mut cfg = self.meta.config.clone();
+        let mut dc = cfg.diffuser.take().expect("a policy with a denoiser has its config");
+        dc.sampler = if steps.is_some() { crate::config::Sampler::Ddim } else { crate::config::Sampler::Ddpm };
+        dc.sampling_steps = steps;
+        cfg.diffuser = Some(dc.clone());
+        cfg.validate()?;
+        d.cfg = dc;
+        self.meta.config = cfg;
+        Ok(())
+    }
+
     /// Keyposes of a batch of validated observations.
     pub fn predict(&self, observations: &[&Observation]) -> Result<(Vec<KeyposeAction>, KeyposeTimings), PolicyError> {
         for o in observations {
@@ -653,6 +670,39 @@ mod tests {
         p.reseed(7);
         let again = p.act(&o).unwrap();
         assert_eq!((first.position, first.segment), (again.position, again.segment));
+    }
+
+    #[test]
+    fn ddim_sampling_on_the_same_weights_gives_valid_segments_and_bad_steps_are_named() {
+        let mut cfg = Config::preset("smoke", "chained_diffuser").unwrap();
+        cfg.diffuser.as_mut().unwrap().inpaint_endpoints = true;
+        let mut p = Policy::untrained(cfg.clone(), ws(), Device::Cpu).unwrap();
+        let o = synthetic_observation(&cfg);
+        p.reseed(3);
+        let ddpm = p.act(&o).unwrap();
+        p.set_sampling_steps(Some(5)).unwrap();
+        assert_eq!(p.config().diffuser.as_ref().unwrap().sampler, crate::config::Sampler::Ddim);
+        p.reseed(3);
+        let ddim = p.act(&o).unwrap();
+        assert_eq!(ddpm.position, ddim.position, "the keypose head is untouched");
+        let (a, b) = (ddpm.segment.unwrap(), ddim.segment.unwrap());
+        assert_ne!(a, b);
+        assert_eq!(b.len(), 50);
+        for w in &b {
+            let n: f64 = w[3..7].iter().map(|v| v * v).sum();
+            assert!(w.iter().all(|v| v.is_finite()) && (n - 1.0).abs() < 1e-6, "{w:?}");
+        }
+        assert!((0..3).all(|c| (b[49][c] - ddim.position[c]).abs() < 1e-4), "the held end: {:?} vs {:?}", b[49], ddim.position);
+        p.set_sampling_steps(None).unwrap();
+        p.reseed(3);
+        assert_eq!(p.act(&o).unwrap().segment.unwrap(), a, "back to DDPM");
+        let k = cfg.diffuser.as_ref().unwrap().denoising_steps;
+        for bad in [1, k + 1] {
+            let e = p.set_sampling_steps(Some(bad)).err().unwrap().to_string();
+            assert!(e.contains("sampling_steps") && e.contains(&format!("2..={k}")), "{e}");
+        }
+        let mut keypose_only = Policy::untrained(Config::preset("smoke", "act3d_planner").unwrap(), ws(), Device::Cpu).unwrap();
+        assert!(keypose_only.set_sampling_steps(Some(5)).err().unwrap().to_string().contains("no denoiser"));
     }
 
     #[test]

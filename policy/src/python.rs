@@ -263,7 +263,26 @@ fn py_to_json(obj: &Bound<'_, PyAny>) -> PyResult<String> {
     if let Ok(s) = obj.extract::<String>() {
         return Ok(s);
     }
+    if let Some(path) = non_finite_number(obj, "") {
+        return Err(PyValueError::new_err(format!("policy config: {path} is not a finite number (NaN or infinity); every setting must be finite")));
+    }
     obj.py().import("json")?.call_method1("dumps", (obj,))?.extract()
+}
+
+/// The dotted path (e.g. "training.learning_rate", "ghost.ball_diameters[1]") of the first
+/// NaN or infinite float in nested dicts and lists, which JSON cannot carry.
+fn non_finite_number(obj: &Bound<'_, PyAny>, path: &str) -> Option<String> {
+    let key = |k: &str| if path.is_empty() { k.to_string() } else { format!("{path}.{k}") };
+    if let Ok(d) = obj.cast::<PyDict>() {
+        return d.iter().find_map(|(k, v)| non_finite_number(&v, &key(&k.str().map(|s| s.to_string()).unwrap_or_default())));
+    }
+    if let Ok(l) = obj.cast::<PyList>() {
+        return l.iter().enumerate().find_map(|(i, v)| non_finite_number(&v, &format!("{path}[{i}]")));
+    }
+    match obj.extract::<f64>() {
+        Ok(v) if !v.is_finite() && obj.is_instance_of::<pyo3::types::PyFloat>() => Some(if path.is_empty() { "the value".into() } else { path.into() }),
+        _ => None,
+    }
 }
 
 fn config_arg(obj: &Bound<'_, PyAny>) -> PyResult<crate::config::Config> {
@@ -535,6 +554,18 @@ impl PyPolicy {
         self.policy()?.set_inference_points(p).map_err(policy_error)
     }
 
+    /// The denoiser's sampler: None = DDPM over all K steps (the paper's), n = n
+    /// deterministic DDIM steps. Settable on a loaded checkpoint.
+    #[getter]
+    fn get_sampling_steps(&self) -> PyResult<Option<i64>> {
+        Ok(self.policy()?.config().diffuser.as_ref().and_then(|d| d.sampling_steps))
+    }
+
+    #[setter]
+    fn set_sampling_steps(&mut self, steps: Option<i64>) -> PyResult<()> {
+        self.policy()?.set_sampling_steps(steps).map_err(policy_error)
+    }
+
     /// Restart the policy's sampling (ghost points, diffusion noise) from `seed`; the
     /// executor calls it at every episode start so an episode's actions do not depend on
     /// the episodes before it.
@@ -563,17 +594,21 @@ fn segment_length(policy: &crate::policy::Policy) -> usize {
 /// end_to_keypose_m, to_own_demo_m, to_nearest_demo_m, max_step_m, path_length_ratio; None
 /// for act3d_planner).
 #[pyfunction]
-#[pyo3(signature = (checkpoint, demos, ghost_points = None, batch_size = 8))]
+#[pyo3(signature = (checkpoint, demos, ghost_points = None, batch_size = 8, sampling_steps = None))]
 fn open_loop_errors<'py>(
     py: Python<'py>,
     checkpoint: std::path::PathBuf,
     demos: Vec<std::path::PathBuf>,
     ghost_points: Option<Vec<i64>>,
     batch_size: usize,
+    sampling_steps: Option<i64>,
 ) -> PyResult<Bound<'py, PyAny>> {
     let mut policy = crate::policy::Policy::load(&checkpoint).map_err(policy_error)?;
     if let Some(p) = points_arg(ghost_points)? {
         policy.set_inference_points(p).map_err(policy_error)?;
+    }
+    if sampling_steps.is_some() {
+        policy.set_sampling_steps(sampling_steps).map_err(policy_error)?;
     }
     let (samples, _) = crate::train::load_samples(&demos, segment_length(&policy)).map_err(policy_error)?;
     let (keyposes, segments) = crate::policy::open_loop_errors(&policy, &samples, batch_size).map_err(policy_error)?;

@@ -13,7 +13,7 @@ use tch::{nn, Device, Tensor};
 use crate::act3d::{LiftedPoints, Workspace};
 use crate::augment;
 use crate::checkpoint::{self, CheckpointMeta, DataInfo};
-use crate::config::{AugmentConfig, Config};
+use crate::config::{AugmentConfig, Config, TrainConfig};
 use crate::dataset::{self, Sample};
 use crate::error::PolicyError;
 use crate::laps::Laps;
@@ -252,11 +252,27 @@ pub fn batch_indices(seed: u64, step: i64, batch_size: usize, n: usize) -> Vec<u
     out
 }
 
+/// Batch `step` of `batch_size` indices into `n` samples with round(share x batch_size) of
+/// them drawn from `with_segment` (see `TrainSet::batch_indices`).
+pub fn shared_batch_indices(seed: u64, step: i64, batch_size: usize, n: usize, with_segment: &[usize], share: f64) -> Vec<usize> {
+    let m = with_segment.len();
+    let from_segments = if m > 0 && m < n { ((share * batch_size as f64).round() as usize).min(batch_size) } else { 0 };
+    let mut idx: Vec<usize> = batch_indices(seed ^ SEGMENT_SHARE_STREAM, step, from_segments, m).into_iter().map(|i| with_segment[i]).collect();
+    idx.extend(batch_indices(seed, step, batch_size - from_segments, n));
+    idx
+}
+
+/// The stream of the segment share's permutations (`TrainSet::batch_indices`), apart from
+/// the all-samples stream.
+const SEGMENT_SHARE_STREAM: u64 = 0x5e9_5ea5;
+
 /// What the steps of one training run read, built once from the demo samples and stacked
 /// so that a batch is an index_select of its rows (`TrainRows`).
 pub struct TrainSet {
     rows: TrainRows,
     len: usize,
+    /// The samples whose segment trains the denoiser (not keypose-only).
+    with_segment: Vec<usize>,
     pub workspace: Workspace,
 }
 
@@ -346,7 +362,8 @@ impl TrainSet {
             segments: Tensor::from_slice(&segments).view([n, segment_length as i64, 8]),
             segment_weights: Tensor::from_slice(&segment_weights),
         };
-        let set = TrainSet { rows, len: samples.len(), workspace };
+        let with_segment = samples.iter().enumerate().filter(|(_, s)| !s.keypose_only).map(|(i, _)| i).collect();
+        let set = TrainSet { rows, len: samples.len(), with_segment, workspace };
         Ok((set, info))
     }
 
@@ -356,6 +373,17 @@ impl TrainSet {
 
     pub fn is_empty(&self) -> bool {
         self.len == 0
+    }
+
+    /// The sample indices of batch `step`. Without a denoiser, or with `segment_share` 0, or
+    /// when every sample (or none) has a segment: consecutive slices of seeded per-epoch
+    /// permutations of all samples (`batch_indices`). Otherwise round(share x batch) of them
+    /// come from permutations of the samples with a segment, on a stream of their own, and
+    /// the rest from the all-samples permutations, so that a batch's segment count does not
+    /// depend on how many keypose-only views the demos carry.
+    pub fn batch_indices(&self, training: &TrainConfig, has_denoiser: bool, step: i64) -> Vec<usize> {
+        let share = if has_denoiser { training.segment_share } else { 0.0 };
+        shared_batch_indices(training.seed, step, training.batch_size as usize, self.len, &self.with_segment, share)
     }
 
     /// The samples `idx` as one batch on `device`.
@@ -430,7 +458,7 @@ impl Trainer<'_> {
         let (cfg, policy, set) = (self.cfg, self.policy, self.set);
         let workspace = set.workspace;
         let device = policy.vs.device();
-        let idx = batch_indices(cfg.training.seed, step, cfg.training.batch_size as usize, set.len());
+        let idx = set.batch_indices(&cfg.training, policy.diffuser.is_some(), step);
         let mut b = set.batch(&idx, device);
         laps.lap("data assembly");
         augment_batch(&mut b, &cfg.training.augment, cfg.coarse_stride, &mut Rng::new(cfg.training.seed ^ AUGMENT_STREAM, step as u64));
@@ -689,3 +717,34 @@ pub fn train(
     })
 }
 
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn segment_share_draws_its_part_of_every_batch_from_the_samples_with_segments() {
+        // 40 samples, every fourth with a segment (as with three keyframe views per keyframe)
+        let with_segment: Vec<usize> = (0..40).step_by(4).collect();
+        for step in 0..50 {
+            let plain = shared_batch_indices(7, step, 8, 40, &with_segment, 0.0);
+            assert_eq!(plain, batch_indices(7, step, 8, 40), "share 0 is the plain permutation");
+            let shared = shared_batch_indices(7, step, 8, 40, &with_segment, 0.5);
+            assert_eq!(shared.len(), 8);
+            assert!(shared[..4].iter().all(|i| i % 4 == 0), "step {step}: {shared:?}");
+            assert!(shared.iter().all(|&i| i < 40));
+            assert_eq!(shared, shared_batch_indices(7, step, 8, 40, &with_segment, 0.5), "a function of the step");
+        }
+        // every sample with a segment comes once per pass over them (10 samples, 4 per batch)
+        let mut seen: Vec<usize> = (0..5).flat_map(|s| shared_batch_indices(7, s, 8, 40, &with_segment, 0.5)[..4].to_vec()).collect();
+        seen.truncate(20);
+        let mut first_pass = seen[..10].to_vec();
+        first_pass.sort();
+        assert_eq!(first_pass, with_segment);
+        // nothing to mix when every sample, or none, has a segment
+        let all: Vec<usize> = (0..40).collect();
+        assert_eq!(shared_batch_indices(7, 3, 8, 40, &all, 0.5), batch_indices(7, 3, 8, 40));
+        assert_eq!(shared_batch_indices(7, 3, 8, 40, &[], 0.5), batch_indices(7, 3, 8, 40));
+        assert_eq!(shared_batch_indices(7, 3, 8, 40, &with_segment, 1.0).len(), 8);
+    }
+}
