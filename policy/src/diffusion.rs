@@ -240,6 +240,30 @@ mod tests {
         }
     }
 
+    /// The paper's two schedules at K = 100, one channel each (position, rotation).
+    fn paper_schedules() -> ChannelSchedules {
+        ChannelSchedules {
+            position: NoiseSchedule::new(BetaSchedule::ScaledLinear, 100),
+            rotation: NoiseSchedule::new(BetaSchedule::SquaredcosCapV2, 100),
+            split: 1,
+        }
+    }
+
+    /// The Gaussian target N(mu, sd^2) per channel of the sampler tests.
+    const TARGET: ([f64; 2], [f64; 2]) = ([0.3, -0.5], [0.2, 0.1]);
+
+    /// E[eps | x_t] for x0 ~ N(mu, sd^2): b (x_t - a mu) / (a^2 sd^2 + b^2), per channel:
+    /// the exact noise predictor of the target.
+    fn exact_eps(sched: &ChannelSchedules, x: &Tensor, t: usize) -> Tensor {
+        let (mu, sd) = TARGET;
+        let ab = [sched.position.alpha_bars[t], sched.rotation.alpha_bars[t]];
+        let row = |f: &dyn Fn(usize) -> f64| Tensor::from_slice(&[0, 1].map(|c| f(c) as f32)).view([1, 1, 2]);
+        let a = row(&|c| ab[c].sqrt());
+        let b = row(&|c| (1.0 - ab[c]).sqrt());
+        let var = row(&|c| ab[c] * sd[c] * sd[c] + 1.0 - ab[c]);
+        &b * (x - &a * row(&|c| mu[c])) / var
+    }
+
     /// With the exact noise predictor of a Gaussian target N(mu, s^2), the sampler's output
     /// has the mean and variance that the exact linear-Gaussian recursion of Eq. 5 gives,
     /// and these are close to the target's. Not equal: DDPM's posterior variance leaves out
@@ -249,12 +273,8 @@ mod tests {
     /// paper uses, which this test pins down.
     #[test]
     fn sampling_with_a_perfect_noise_predictor_reproduces_a_gaussian() {
-        let sched = ChannelSchedules {
-            position: NoiseSchedule::new(BetaSchedule::ScaledLinear, 100),
-            rotation: NoiseSchedule::new(BetaSchedule::SquaredcosCapV2, 100),
-            split: 1,
-        };
-        let (mu, sd) = ([0.3f64, -0.5], [0.2f64, 0.1]);
+        let sched = paper_schedules();
+        let (mu, sd) = TARGET;
         let n = 4000i64;
         let mut rng = Rng::new(11, 0);
         let mut normal = |shape: [i64; 3]| {
@@ -262,15 +282,10 @@ mod tests {
             Tensor::from_slice(&v).view(shape)
         };
         let mut x = normal([n, 1, 2]);
-        let mu_t = Tensor::from_slice(&mu.map(|v| v as f32)).view([1, 1, 2]);
         let (mut m_exact, mut v_exact) = ([0.0f64; 2], [1.0f64; 2]);
         for t in (0..100).rev() {
-            // E[eps | x_t] for x0 ~ N(mu, sd^2): b (x_t - a mu) / (a^2 sd^2 + b^2), per channel
             let ab = [sched.position.alpha_bars[t], sched.rotation.alpha_bars[t]];
-            let a = Tensor::from_slice(&ab.map(|v| v.sqrt() as f32)).view([1, 1, 2]);
-            let b = Tensor::from_slice(&ab.map(|v| (1.0 - v).sqrt() as f32)).view([1, 1, 2]);
-            let var = Tensor::from_slice(&[0, 1].map(|c| (ab[c] * sd[c] * sd[c] + 1.0 - ab[c]) as f32)).view([1, 1, 2]);
-            let eps = &b * (&x - &a * &mu_t) / var;
+            let eps = exact_eps(&sched, &x, t);
             let x0 = sched.x0_from_prediction(&x, &eps, t, PredictionType::Epsilon);
             x = sched.step(&x, &x0, t, &normal([n, 1, 2]));
             // the same step in closed form: E[x0 | x_t] = mu + k (x_t - a mu)
@@ -313,12 +328,8 @@ mod tests {
     /// at 100 steps 0.99 and 0.93. Few-step samples lean towards the conditional mean.
     #[test]
     fn ddim_with_a_perfect_noise_predictor_keeps_the_targets_mean_in_few_steps() {
-        let sched = ChannelSchedules {
-            position: NoiseSchedule::new(BetaSchedule::ScaledLinear, 100),
-            rotation: NoiseSchedule::new(BetaSchedule::SquaredcosCapV2, 100),
-            split: 1,
-        };
-        let (mu, sd) = ([0.3f64, -0.5], [0.2f64, 0.1]);
+        let sched = paper_schedules();
+        let (mu, sd) = TARGET;
         let n = 4000i64;
         let ab = |t: usize| [sched.position.alpha_bars[t], sched.rotation.alpha_bars[t]];
         let mut rng = Rng::new(12, 0);
@@ -335,12 +346,8 @@ mod tests {
                 .collect();
             let run = || {
                 let mut x = Tensor::from_slice(&start).view([n, 1, 2]);
-                let mu_t = Tensor::from_slice(&mu.map(|v| v as f32)).view([1, 1, 2]);
                 for (i, &t) in steps.iter().enumerate() {
-                    let a = Tensor::from_slice(&ab(t).map(|v| v.sqrt() as f32)).view([1, 1, 2]);
-                    let b = Tensor::from_slice(&ab(t).map(|v| (1.0 - v).sqrt() as f32)).view([1, 1, 2]);
-                    let var = Tensor::from_slice(&[0, 1].map(|c| (ab(t)[c] * sd[c] * sd[c] + 1.0 - ab(t)[c]) as f32)).view([1, 1, 2]);
-                    let eps = &b * (&x - &a * &mu_t) / var;
+                    let eps = exact_eps(&sched, &x, t);
                     let x0 = sched.x0_from_prediction(&x, &eps, t, PredictionType::Epsilon);
                     x = sched.ddim_step(&x, &x0, t, steps.get(i + 1).copied());
                 }
