@@ -10,6 +10,11 @@ def _add_json(p: argparse.ArgumentParser) -> None:
     p.add_argument("--json", action="store_true", help="print one JSON object instead of text")
 
 
+def _add_sampling_steps(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--sampling-steps", type=int, default=None, metavar="N",
+                   help="sample segments with N deterministic DDIM steps instead of DDPM's K (same weights)")
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="harness", description="ChainedDiffuser benchmark harness")
     sub = parser.add_subparsers(dest="command", required=True)
@@ -85,8 +90,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--checkpoint", required=True)
     p.add_argument("--demos", nargs="+", required=True)
     p.add_argument("--ghost-points", type=int, nargs=3, default=None, metavar=("S1", "S2", "S3"))
-    p.add_argument("--sampling-steps", type=int, default=None, metavar="N",
-                   help="sample segments with N deterministic DDIM steps instead of DDPM's K (same weights)")
+    _add_sampling_steps(p)
     p.add_argument("--out", default=None, help="write the per-sample errors here (JSON)")
     _add_json(p)
     p = sub.add_parser("plot-training", help="loss curves of a checkpoint as a PNG")
@@ -134,8 +138,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--method", default="chained_diffuser", choices=["chained_diffuser", "act3d_planner", "act3d_regression", "openloop_diffusion"])
     p.add_argument("--checkpoint", default=None, help="a trained checkpoint (default: an untrained network of --preset)")
     p.add_argument("--ghost-points", type=int, nargs=3, default=None, metavar=("S1", "S2", "S3"))
-    p.add_argument("--sampling-steps", type=int, default=None, metavar="N",
-                   help="sample segments with N deterministic DDIM steps instead of DDPM's K (same weights)")
+    _add_sampling_steps(p)
     p.add_argument("--repeats", type=int, default=5)
     _add_json(p)
     p = b.add_parser("train", help="training steps/s and the time of each part of a step, on real demo samples")

@@ -285,7 +285,7 @@ def bench_policy(args) -> int:
         "cameras": len(policy.cameras),
         "image_size": policy.image_size,
         "ghost_points": policy.ghost_points,
-        "sampling_steps": policy.sampling_steps if policy.meta["config"].get("diffuser") else None,
+        "sampling_steps": policy.sampling_steps,
         "repeats": args.repeats,
         "torch_threads": torch.get_num_threads(),
         "median_s": {k: round(v, 5) for k, v in median.items()},

@@ -306,7 +306,8 @@ impl Denoiser {
     }
 
     /// Sample segments: K ancestral DDPM steps (Eq. 5) from x_K ~ N(0, I), or the config's
-    /// `sampling_steps` deterministic DDIM steps, or one pass for the regression baseline. Returns x0 (B, S, 9) normalised and gripper probabilities (B, S).
+    /// `sampling_steps` deterministic DDIM steps, or one pass for the regression baseline.
+    /// Returns x0 (B, S, 9) normalised and gripper probabilities (B, S).
     pub fn sample(&self, rng: &mut Rng, ctx: &DiffusionContext, ws: &Workspace, regression: bool, known: &KnownEnds) -> (Tensor, Tensor) {
         let (b, s) = (ctx.batch, self.cfg.segment_length);
         let dev = ctx.mask.device();

@@ -154,9 +154,7 @@ impl ChannelSchedules {
         let sigma = self.per_channel(&ts, c, |s, i| s.posterior(i).sigma).to_device(dev);
         mean + noise * sigma
     }
-}
 
-impl ChannelSchedules {
     /// One deterministic DDIM step (Song et al. 2021, Eq. 12 with sigma = 0) from x_t to
     /// x_s for s < t (`s` None: to the clean sample, which is x0_hat): the noise implied by
     /// x0_hat at t, eps = (x_t - sqrt(ab_t) x0_hat) / sqrt(1 - ab_t), then

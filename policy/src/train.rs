@@ -717,7 +717,6 @@ pub fn train(
     })
 }
 
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -736,8 +735,7 @@ mod tests {
             assert_eq!(shared, shared_batch_indices(7, step, 8, 40, &with_segment, 0.5), "a function of the step");
         }
         // every sample with a segment comes once per pass over them (10 samples, 4 per batch)
-        let mut seen: Vec<usize> = (0..5).flat_map(|s| shared_batch_indices(7, s, 8, 40, &with_segment, 0.5)[..4].to_vec()).collect();
-        seen.truncate(20);
+        let seen: Vec<usize> = (0..5).flat_map(|s| shared_batch_indices(7, s, 8, 40, &with_segment, 0.5)[..4].to_vec()).collect();
         let mut first_pass = seen[..10].to_vec();
         first_pass.sort();
         assert_eq!(first_pass, with_segment);
