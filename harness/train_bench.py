@@ -141,6 +141,8 @@ def main(args) -> int:
         "split_ms": {part: round(s * 1000.0, 2) for part, s in r["split_s"]}, "last_losses": r["last_losses"],
         "commit": git_commit(), "machine": machine(),
     }
+    if r.get("denoiser_set_s") is not None:  # training.denoiser_only: its inputs computed once, before the steps
+        result["denoiser_set_s"] = round(r["denoiser_set_s"], 2)
     if args.against:
         rounds = []
         for _ in range(args.rounds):  # alternate the two builds so drift hits both alike
@@ -160,6 +162,8 @@ def main(args) -> int:
           f"{result['machine']}")
     print(f"  {result['steps_per_s']:.3f} steps/s ({result['seconds_per_step'] * 1000:.0f} ms per step, "
           f"{args.steps} steps after {args.warmup} warm-up)")
+    if "denoiser_set_s" in result:
+        print(f"  before the first step: the denoiser's inputs of every sample computed once in {result['denoiser_set_s']:.1f} s")
     total = sum(result["split_ms"].values())
     print(f"  one step, part by part (median of {args.split_steps}, backward split; sum {total:.0f} ms):")
     for part, ms in result["split_ms"].items():

@@ -225,6 +225,46 @@ def test_every_trajectory_method_trains_jointly_and_returns_segments(demo_dir, t
     assert a["timings"]["denoising_s"] > 0
 
 
+def test_denoiser_only_trains_the_denoiser_alone_from_a_keypose_checkpoint(demo_dir, trained, tmp_path):
+    """training.denoiser_only: the encoder and keypose head keep the --init-from checkpoint's
+    weights bit for bit, the denoiser's change, a stop and resume equals the uninterrupted
+    run (each sample's inputs computed again give the same), and what it cannot do is said."""
+    from safetensors.numpy import load_file
+
+    head, _, _ = trained
+    cfg = cp.default_config("smoke", "chained_diffuser")
+    cfg["training"].update(steps=6, log_every=3, checkpoint_every=3, denoiser_only=True, segment_share=0.5)
+    cfg["diffuser"]["prediction_type"] = "sample"
+    whole, part = tmp_path / "whole", tmp_path / "part"
+    reports = []
+    cp.train(cfg, [str(demo_dir)], str(whole), init_from=str(head), progress=reports.append)
+    assert set(reports[-1]["losses"]) == {"diffusion", "segment_gripper", "total"}
+    assert all(np.isfinite(r["losses"]["total"]) for r in reports)
+    cp.train(cfg, [str(demo_dir)], str(part), init_from=str(head), stop_after=3)
+    w3 = load_file(str(part / "model.safetensors"))
+    s = cp.train(cfg, [str(demo_dir)], str(part))
+    assert s["resumed_from"] == 3 and (part / "model.safetensors").read_bytes() == (whole / "model.safetensors").read_bytes()
+    before, after = load_file(str(head / "model.safetensors")), load_file(str(whole / "model.safetensors"))
+    frozen = [k for k in after if not k.startswith("diffuser.")]
+    assert frozen and all(np.array_equal(before[k], after[k]) for k in frozen)
+    assert any(not np.array_equal(w3[k], after[k]) for k in after if k.startswith("diffuser."))
+    opt = load_file(str(whole / "optimizer.safetensors"))
+    assert all(k == "step" or k[2:].startswith("diffuser.") for k in opt)  # no state for frozen weights
+    policy = cp.Policy.load(str(whole))
+    assert policy.act(observation(cp.read_dataset(str(demo_dir))[0], policy.cameras))["segment"].shape == (50, 8)
+    # without a trained head to freeze, with augmentation, or with no denoiser: refused, named
+    with pytest.raises(ValueError, match="--init-from"):
+        cp.train(cfg, [str(demo_dir)], str(tmp_path / "no_init"))
+    aug = json.loads(json.dumps(cfg))
+    aug["training"]["augment"]["crop_scale"] = [0.9, 1.0]
+    with pytest.raises(ValueError, match="training.augment"):
+        cp.train(aug, [str(demo_dir)], str(tmp_path / "aug"), init_from=str(head))
+    planner = cp.default_config("smoke", "act3d_planner")
+    planner["training"]["denoiser_only"] = True
+    with pytest.raises(ValueError, match="denoiser_only.*no denoiser"):
+        cp.validate_config(planner)
+
+
 def test_bench_train_reports_steps_per_second_and_the_split_of_a_step(demo_dir):
     r = run("bench", "train", "--preset", "smoke", "--method", "chained_diffuser", "--demos", str(demo_dir), "--steps", "2",
             "--warmup", "1", "--split-steps", "1", "--threads", "1", "--json")

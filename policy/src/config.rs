@@ -162,6 +162,14 @@ pub struct TrainConfig {
     /// permutation of all samples (checkpoints written before it existed load as 0).
     #[serde(default)]
     pub segment_share: f64,
+    /// Train only the trajectory network, from a checkpoint whose encoder and keypose head
+    /// are trained (`--init-from`): they stay frozen, so what the denoiser reads of each
+    /// sample (its scene, proprio and instruction tokens and the keypose the head predicts)
+    /// is computed once before the first step, and a step costs the denoiser's forward and
+    /// backward alone. Needs augmentation off (it would change those tokens every step).
+    /// Off in every preset (checkpoints written before it existed load as off).
+    #[serde(default)]
+    pub denoiser_only: bool,
 }
 
 /// Training-time augmentation of each batch (crate::augment), drawn per sample and view from
@@ -278,6 +286,7 @@ impl Config {
                     gripper_weight: 1.0,
                     augment: AugmentConfig::default(),
                     segment_share: 0.0,
+                    denoiser_only: false,
                 },
             },
             "cpu" => Config {
@@ -313,6 +322,7 @@ impl Config {
                     gripper_weight: 1.0,
                     augment: AugmentConfig::default(),
                     segment_share: 0.0,
+                    denoiser_only: false,
                 },
             },
             "paper" => Config {
@@ -350,6 +360,7 @@ impl Config {
                     gripper_weight: 1.0,
                     augment: AugmentConfig::default(),
                     segment_share: 0.0,
+                    denoiser_only: false,
                 },
             },
             other => return Err(ConfigError(format!("unknown preset '{other}'; presets: {}", PRESETS.join(", ")))),
@@ -539,6 +550,18 @@ impl Config {
         }
         if !(a.proprio_rotation_std_deg.is_finite() && (0.0..=45.0).contains(&a.proprio_rotation_std_deg)) {
             return err(format!("training.augment.proprio_rotation_std_deg: degrees in [0, 45], got {}", a.proprio_rotation_std_deg));
+        }
+        if t.denoiser_only {
+            if !(self.has_diffuser() && self.has_keypose_head()) {
+                return err(format!(
+                    "training.denoiser_only: trains the denoiser under a frozen keypose head; method {} has no {}",
+                    self.method,
+                    if self.has_diffuser() { "keypose head" } else { "denoiser" }
+                ));
+            }
+            if a.crops() || a.perturbs_proprio() {
+                return err("training.denoiser_only: computes each sample's tokens once, which augmentation would change every step; turn training.augment off".into());
+            }
         }
         Ok(())
     }

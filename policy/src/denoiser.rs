@@ -92,6 +92,71 @@ struct DenoiserLayer {
     norm3: nn::LayerNorm,
 }
 
+/// What the denoiser reads of an encoded scene (B rows): the coarse scene tokens with their
+/// positions and validity, the proprio token and the instruction tokens. With a frozen
+/// encoder these are a pure function of the sample, so `training.denoiser_only` computes
+/// them once per sample and keeps them on the CPU as N rows.
+pub struct SceneTokens {
+    coarse: Tensor,           // (B, Nc, F)
+    coarse_xyz: Tensor,       // (B, Nc, 3)
+    coarse_valid: Tensor,     // (B, Nc) bool
+    proprio: Tensor,          // (B, 1, F)
+    proprio_xyz: Tensor,      // (B, 1, 3)
+    instruction: Tensor,      // (B, L, F)
+    instruction_mask: Tensor, // (B, L) bool
+}
+
+impl SceneTokens {
+    /// The denoiser's part of `scene` (shared storage, gradients kept).
+    pub fn of(scene: &Scene) -> SceneTokens {
+        SceneTokens {
+            coarse: scene.coarse.shallow_clone(),
+            coarse_xyz: scene.coarse_xyz.shallow_clone(),
+            coarse_valid: scene.coarse_valid.shallow_clone(),
+            proprio: scene.proprio.shallow_clone(),
+            proprio_xyz: scene.proprio_xyz.shallow_clone(),
+            instruction: scene.instruction.shallow_clone(),
+            instruction_mask: scene.instruction_mask.shallow_clone(),
+        }
+    }
+
+    fn map(&self, f: impl Fn(&Tensor) -> Tensor) -> SceneTokens {
+        SceneTokens {
+            coarse: f(&self.coarse),
+            coarse_xyz: f(&self.coarse_xyz),
+            coarse_valid: f(&self.coarse_valid),
+            proprio: f(&self.proprio),
+            proprio_xyz: f(&self.proprio_xyz),
+            instruction: f(&self.instruction),
+            instruction_mask: f(&self.instruction_mask),
+        }
+    }
+
+    /// Detached copies on the CPU, to be kept (no graph, no device memory).
+    pub fn detached_cpu(&self) -> SceneTokens {
+        self.map(|t| t.detach().to_device(tch::Device::Cpu))
+    }
+
+    /// The rows `idx` (an int64 index tensor) on `device`.
+    pub fn select(&self, idx: &Tensor, device: tch::Device) -> SceneTokens {
+        self.map(|t| t.index_select(0, idx).to_device(device))
+    }
+
+    /// Rows of several batches stacked.
+    pub fn cat(parts: &[SceneTokens]) -> SceneTokens {
+        let all = |f: fn(&SceneTokens) -> &Tensor| Tensor::cat(&parts.iter().map(f).collect::<Vec<_>>(), 0);
+        SceneTokens {
+            coarse: all(|p| &p.coarse),
+            coarse_xyz: all(|p| &p.coarse_xyz),
+            coarse_valid: all(|p| &p.coarse_valid),
+            proprio: all(|p| &p.proprio),
+            proprio_xyz: all(|p| &p.proprio_xyz),
+            instruction: all(|p| &p.instruction),
+            instruction_mask: all(|p| &p.instruction_mask),
+        }
+    }
+}
+
 /// The conditioning of one macro step, projected once per layer.
 pub struct DiffusionContext {
     /// Per layer: keys and values of the fixed conditioning tokens (B, heads, M, F/heads).
@@ -199,7 +264,7 @@ impl Denoiser {
 
     /// Project the conditioning tokens of a macro step once: scene (coarse) tokens,
     /// proprio, macro-action token at the keypose xyz (if any), instruction.
-    pub fn context(&self, scene: &Scene, keypose: Option<&Tensor>, ws: &Workspace) -> DiffusionContext {
+    pub fn context(&self, scene: &SceneTokens, keypose: Option<&Tensor>, ws: &Workspace) -> DiffusionContext {
         let b = scene.coarse.size()[0];
         let dev = scene.coarse.device();
         let l = scene.instruction.size()[1];

@@ -7,7 +7,7 @@ use std::time::Instant;
 use tch::{nn, Device, Kind, Tensor};
 
 use crate::act3d::{Act3d, KeyposeTimings, ObservationBatch, Workspace};
-use crate::denoiser::{decode_segments, Denoiser};
+use crate::denoiser::{decode_segments, Denoiser, SceneTokens};
 use crate::checkpoint::{self, CheckpointMeta};
 use crate::config::Config;
 use crate::dataset::Sample;
@@ -318,7 +318,7 @@ impl Policy {
                 None => None,
                 Some(d) => {
                     let t = Instant::now();
-                    let ctx = d.context(&scene, keypose.as_ref(), &ws);
+                    let ctx = d.context(&SceneTokens::of(&scene), keypose.as_ref(), &ws);
                     let known = d.known_ends(&b.proprio, keypose.as_ref(), &ws);
                     let (x0, grip) = d.sample(&mut rng, &ctx, &ws, cfg.method == "act3d_regression", &known);
                     let mut segs = decode_segments(&x0, &grip, &ws)?;
@@ -612,7 +612,7 @@ mod tests {
         let o = synthetic_observation(&cfg);
         let scene = p.model.encode(&batch(&[&o, &o], Device::Cpu));
         let d = p.diffuser.as_ref().unwrap();
-        let ctx = d.context(&scene, None, &ws());
+        let ctx = d.context(&SceneTokens::of(&scene), None, &ws());
         let s = cfg.diffuser.as_ref().unwrap().segment_length;
         let seg = |shift: f64| {
             let rows: Vec<f32> = (0..s).flat_map(|i| [0.1 + 0.01 * i as f32, 0.0, 0.3, 1.0, 0.0, 0.0, 0.0, 1.0]).collect();

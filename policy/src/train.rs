@@ -15,6 +15,7 @@ use crate::augment;
 use crate::checkpoint::{self, CheckpointMeta, DataInfo};
 use crate::config::{AugmentConfig, Config, TrainConfig};
 use crate::dataset::{self, Sample};
+use crate::denoiser::SceneTokens;
 use crate::error::PolicyError;
 use crate::laps::Laps;
 use crate::policy::{batch, Observation, Policy};
@@ -392,6 +393,61 @@ impl TrainSet {
     }
 }
 
+/// What `training.denoiser_only` trains on: for every sample whose segment trains the
+/// denoiser, the tokens it reads (`SceneTokens`) and the keypose the frozen head predicts
+/// for it, computed once before the first step (on the CPU, in sample order), and its
+/// target segment. The keypose is predicted as the joint schedule does (the training
+/// ghost-point counts), from a stream of its own: one draw per sample, where joint training
+/// draws anew at each step.
+struct DenoiserSet {
+    tokens: SceneTokens,
+    keyposes: Option<Tensor>, // (N, 8) xyz, wxyz, gripper
+    segments: Tensor,         // (N, S, 8)
+    len: usize,
+}
+
+/// The stream of the keyposes `DenoiserSet` conditions on.
+const DENOISER_SET_STREAM: u64 = 0xD0_5E70;
+
+impl DenoiserSet {
+    fn build(cfg: &Config, policy: &Policy, set: &TrainSet) -> Result<DenoiserSet, PolicyError> {
+        let device = policy.vs.device();
+        let (mut tokens, mut keyposes, mut segments) = (Vec::new(), Vec::new(), Vec::new());
+        tch::no_grad(|| {
+            for (i, chunk) in set.with_segment.chunks(16).enumerate() {
+                let b = set.batch(chunk, device);
+                let scene = policy.model.encode_lifted(&b.images, b.lifted, &b.proprio, &b.instruction, &b.instruction_mask, &mut Laps::off());
+                if cfg.has_keypose_head() {
+                    let mut rng = Rng::new(cfg.training.seed ^ DENOISER_SET_STREAM, i as u64);
+                    let p = policy.model.predict(&mut rng, &scene, &set.workspace, cfg.ghost.train_points, &mut Default::default());
+                    keyposes.push(Tensor::cat(&[p.position, p.quaternion, p.gripper.unsqueeze(1)], 1).to_device(Device::Cpu));
+                }
+                tokens.push(SceneTokens::of(&scene).detached_cpu());
+                segments.push(b.segments.to_device(Device::Cpu));
+            }
+        });
+        if tokens.is_empty() {
+            return Err(PolicyError::Input("training.denoiser_only: no sample of these demos has a segment (all are keyframe views)".into()));
+        }
+        Ok(DenoiserSet {
+            tokens: SceneTokens::cat(&tokens),
+            keyposes: (!keyposes.is_empty()).then(|| Tensor::cat(&keyposes, 0)),
+            segments: Tensor::cat(&segments, 0),
+            len: set.with_segment.len(),
+        })
+    }
+}
+
+/// Only the denoiser's weights train (`training.denoiser_only`): the encoder and the
+/// keypose head get no gradient, so the optimizer holds none of their state.
+fn freeze_all_but_the_denoiser(policy: &Policy) {
+    for (name, var) in policy.vs.variables() {
+        if !name.starts_with("diffuser.") {
+            let _ = var.shallow_clone().set_requires_grad(false);
+        }
+    }
+}
+
 /// A freshly initialised policy for training `cfg`: with the pretrained backbone if the
 /// config names one, frozen if it says so.
 fn initial_policy(cfg: &Config, workspace: Workspace) -> Result<Policy, PolicyError> {
@@ -447,6 +503,8 @@ struct Trainer<'a> {
     opt: &'a mut AdamW,
     set: &'a TrainSet,
     keypose_only_steps: i64,
+    /// With `training.denoiser_only`: what each step reads instead of `set`.
+    denoiser_set: Option<&'a DenoiserSet>,
 }
 
 impl Trainer<'_> {
@@ -455,6 +513,9 @@ impl Trainer<'_> {
     /// runs part by part through detached copies of the encoder's outputs, so `laps` can
     /// time each part's backward; the gradients are the same.
     fn step(&mut self, step: i64, laps: &mut Laps, split_backward: bool) -> Result<Vec<(&'static str, Tensor)>, PolicyError> {
+        if let Some(ds) = self.denoiser_set {
+            return self.denoiser_step(ds, step, laps);
+        }
         let (cfg, policy, set) = (self.cfg, self.policy, self.set);
         let workspace = set.workspace;
         let device = policy.vs.device();
@@ -491,7 +552,7 @@ impl Trainer<'_> {
                     predicted_keypose = Some(k);
                     laps.lap("keypose prediction for the denoiser (no grad)");
                 }
-                let ctx = d.context(&scene, predicted_keypose.as_ref(), &workspace);
+                let ctx = d.context(&SceneTokens::of(&scene), predicted_keypose.as_ref(), &workspace);
                 let (mse, grip) = d.loss(&mut rng, &ctx, seg, &b.segment_weights, &workspace, cfg.method == "act3d_regression");
                 let term = &mse * dcfg.diffusion_weight + &grip * dcfg.gripper_weight;
                 loss = loss + &term;
@@ -501,10 +562,7 @@ impl Trainer<'_> {
             }
         }
         parts.push(("total", loss.shallow_clone()));
-        let total = loss.double_value(&[]);
-        if !total.is_finite() {
-            return Err(PolicyError::Diverged(format!("loss is {total} at step {step}; lower training.learning_rate")));
-        }
+        finite(&loss, step)?;
         laps.lap("losses");
         self.opt.zero_grad();
         if split_backward {
@@ -532,6 +590,44 @@ impl Trainer<'_> {
         laps.lap("optimizer step");
         Ok(parts)
     }
+
+    /// A step of `training.denoiser_only`: a batch of `ds`'s rows (seeded per-epoch
+    /// permutations of them), the diffusion loss and its backward through the denoiser alone.
+    fn denoiser_step(&mut self, ds: &DenoiserSet, step: i64, laps: &mut Laps) -> Result<Vec<(&'static str, Tensor)>, PolicyError> {
+        let (cfg, policy) = (self.cfg, self.policy);
+        let (d, dcfg) = (policy.diffuser.as_ref().expect("validated: denoiser_only needs a denoiser"), cfg.diffuser.as_ref().expect("validated"));
+        let device = policy.vs.device();
+        let workspace = self.set.workspace;
+        let idx = batch_indices(cfg.training.seed, step, cfg.training.batch_size as usize, ds.len);
+        let idx = Tensor::from_slice(&idx.iter().map(|&i| i as i64).collect::<Vec<_>>());
+        let tokens = ds.tokens.select(&idx, device);
+        let keypose = ds.keyposes.as_ref().map(|k| k.index_select(0, &idx).to_device(device));
+        let segments = ds.segments.index_select(0, &idx).to_device(device);
+        let weights = Tensor::ones([idx.size()[0]], (tch::Kind::Float, device));
+        laps.lap("data assembly");
+        let mut rng = Rng::new(cfg.training.seed, step as u64);
+        let ctx = d.context(&tokens, keypose.as_ref(), &workspace);
+        let (mse, grip) = d.loss(&mut rng, &ctx, &segments, &weights, &workspace, cfg.method == "act3d_regression");
+        let loss = &mse * dcfg.diffusion_weight + &grip * dcfg.gripper_weight;
+        finite(&loss, step)?;
+        laps.lap("denoiser forward + loss");
+        self.opt.zero_grad();
+        loss.f_backward()?;
+        laps.lap("backward");
+        self.opt.step();
+        laps.lap("optimizer step");
+        Ok(vec![("diffusion", mse), ("segment_gripper", grip), ("total", loss)])
+    }
+}
+
+/// A loss that is not finite stops training with what to change.
+fn finite(loss: &Tensor, step: i64) -> Result<(), PolicyError> {
+    let total = loss.double_value(&[]);
+    if total.is_finite() {
+        Ok(())
+    } else {
+        Err(PolicyError::Diverged(format!("loss is {total} at step {step}; lower training.learning_rate")))
+    }
 }
 
 /// What `harness bench train` measures: steps/s over plain training steps and, from a few
@@ -548,6 +644,9 @@ pub struct TrainBench {
     pub split_s: Vec<(String, f64)>,
     pub split_steps: i64,
     pub last_losses: BTreeMap<String, f64>,
+    /// With `training.denoiser_only`: seconds spent computing the denoiser's inputs of
+    /// every sample before the first step (not in `seconds`).
+    pub denoiser_set_s: Option<f64>,
 }
 
 /// Time training steps of `cfg` on the demo folders, writing nothing: `warmup` steps, then
@@ -559,9 +658,17 @@ pub fn bench(cfg: &Config, folders: &[PathBuf], steps: i64, warmup: i64, split_s
     }
     let (set, _) = TrainSet::load(cfg, folders)?;
     let policy = initial_policy(cfg, set.workspace)?;
+    let t0 = Instant::now();
+    let denoiser_set = if cfg.training.denoiser_only {
+        freeze_all_but_the_denoiser(&policy);
+        Some(DenoiserSet::build(cfg, &policy, &set)?)
+    } else {
+        None
+    };
+    let denoiser_set_s = denoiser_set.is_some().then(|| t0.elapsed().as_secs_f64());
     let mut opt = AdamW::new(&policy.vs, cfg.training.learning_rate, cfg.training.weight_decay);
     // the diffuser trains from the first step, as after `--init-from` in the sweep
-    let mut trainer = Trainer { cfg, policy: &policy, opt: &mut opt, set: &set, keypose_only_steps: 0 };
+    let mut trainer = Trainer { cfg, policy: &policy, opt: &mut opt, set: &set, keypose_only_steps: 0, denoiser_set: denoiser_set.as_ref() };
     for step in 0..warmup {
         trainer.step(step, &mut Laps::off(), false)?;
     }
@@ -596,6 +703,7 @@ pub fn bench(cfg: &Config, folders: &[PathBuf], steps: i64, warmup: i64, split_s
         split_s: per_part.into_iter().map(|(p, mut v)| (p.to_string(), median(&mut v))).collect(),
         split_steps,
         last_losses: parts.iter().map(|(k, v)| (k.to_string(), v.double_value(&[]))).collect(),
+        denoiser_set_s,
     })
 }
 
@@ -608,6 +716,12 @@ pub fn train(
     progress: &mut dyn FnMut(&Progress) -> Result<(), String>,
 ) -> Result<TrainSummary, PolicyError> {
     cfg.validate()?;
+    let resuming = options.resume && out_dir.join(checkpoint::META).exists();
+    if cfg.training.denoiser_only && options.init_from.is_none() && !resuming {
+        return Err(PolicyError::Input(
+            "training.denoiser_only: trains the denoiser under a frozen, trained encoder and keypose head; start from a keypose checkpoint of these demos (--init-from)".into(),
+        ));
+    }
     let (set, info) = TrainSet::load(cfg, folders)?;
     let workspace = set.workspace;
 
@@ -616,6 +730,9 @@ pub fn train(
     let mut init_from = None;
     if let Some(dir) = &options.init_from {
         init_from = Some(init_from_keypose_checkpoint(&mut policy, dir, cfg, &info)?);
+    }
+    if cfg.training.denoiser_only {
+        freeze_all_but_the_denoiser(&policy);
     }
     let mut opt = AdamW::new(&policy.vs, cfg.training.learning_rate, cfg.training.weight_decay);
     let mut start_step = 0;
@@ -675,7 +792,8 @@ pub fn train(
             opt.save(o)
         })
     };
-    let mut trainer = Trainer { cfg, policy: &policy, opt: &mut opt, set: &set, keypose_only_steps };
+    let denoiser_set = if cfg.training.denoiser_only && start_step < end { Some(DenoiserSet::build(cfg, &policy, &set)?) } else { None };
+    let mut trainer = Trainer { cfg, policy: &policy, opt: &mut opt, set: &set, keypose_only_steps, denoiser_set: denoiser_set.as_ref() };
     for step in start_step..end {
         let parts = trainer.step(step, &mut Laps::off(), false)?;
         let done = step + 1;
