@@ -31,6 +31,10 @@ if CONTROL_MODE not in CONTROLLERS:
     raise ValueError(f"HARNESS_CONTROLLER={CONTROL_MODE!r}: expected one of {', '.join(CONTROLLERS)}")
 FINGER_OPEN = 0.04  # m per finger at full opening
 IK_ITERATIONS = 100  # as ManiSkill's pd_ee_pose on the CPU
+WAYPOINT_HZ = 10.0  # segments are followed at the paper's 10 Hz
+# The Panda's Cartesian velocity limits (Franka's published FCI limits for the end effector).
+TCP_SPEED_LIMIT = 1.7  # m/s
+TCP_ROTATION_SPEED_LIMIT = 2.5  # rad/s
 
 
 def _np(x):

@@ -25,18 +25,17 @@ from harness.keyframes import extract_keyframes
 from harness.segments import SEGMENT_LENGTH, resample_segment
 from tasks.base import success_of
 
-WAYPOINT_HZ = 10.0  # segments are followed at the paper's 10 Hz
+WAYPOINT_HZ = control.WAYPOINT_HZ
 REACH_TOLERANCE = 0.005  # m: after a segment, hold its last pose until the TCP is this close
 MAX_CATCH_UP = 20  # control steps
 SETTLE_STEPS = 5  # control steps held after every segment (the arm stops)
 GRIP_SETTLE_STEPS = 10  # ... and after a segment that opens or closes the gripper (as the expert's Grip)
-# The Panda's Cartesian velocity limits (Franka's published FCI limits for the end effector):
-# a segment whose waypoints, followed at 10 Hz, move the TCP faster ends the episode as
-# `safety_limit`, as the robot's controller would refuse it, so a success reached by
-# thrashing through the scene is not one. (How the executor joins the live TCP to a
-# segment's first waypoint is the executor's, not the policy's, and is not checked.)
-TCP_SPEED_LIMIT = 1.7  # m/s
-TCP_ROTATION_SPEED_LIMIT = 2.5  # rad/s
+# The Panda's Cartesian velocity limits (harness.control): a segment whose waypoints, followed
+# at 10 Hz, move the TCP faster ends the episode as `safety_limit`, as the robot's controller
+# would refuse it, so a success reached by thrashing through the scene is not one. (How the
+# executor joins the live TCP to a segment's first waypoint is the executor's, not the
+# policy's, and is not checked.)
+TCP_SPEED_LIMIT, TCP_ROTATION_SPEED_LIMIT = control.TCP_SPEED_LIMIT, control.TCP_ROTATION_SPEED_LIMIT
 FAILURE_REASONS = ("timeout", "planner_failed", "ik_failed", "sim_unstable", "safety_limit", "policy_error", "harness_error")
 LAG_LIMIT = 0.015  # m: while following a segment, hold a target the TCP trails by more than this ...
 MAX_LAG_HOLD = 4  # ... for up to this many extra control steps (the controller stalls on far targets)

@@ -11,6 +11,8 @@ from pathlib import Path
 
 import numpy as np
 
+from harness import control
+
 METHODS = ("chained_diffuser", "act3d_planner", "act3d_regression", "openloop_diffusion")
 PRESETS = ("smoke", "cpu", "paper")
 DEMOS_ROOT = Path("demos")
@@ -86,12 +88,17 @@ def apply_override(cfg: dict, item: str) -> None:
     node[keys[-1]] = value
 
 
+# The executor's speed check (harness.evaluate.check_segment_speed) as a turn between
+# consecutive waypoints: the Panda's rotation speed limit at the waypoint rate (14.3 degrees).
+MAX_TURN_PER_WAYPOINT_DEG = float(np.degrees(control.TCP_ROTATION_SPEED_LIMIT / control.WAYPOINT_HZ))
+
+
 def segment_summary(errors: list[dict]) -> dict:
     cm = lambda key: np.array([e[key] for e in errors]) * 100.0  # noqa: E731
     # the segments from each episode's start: the free moves, where demos recorded with
     # `--detour` have two modes (the later segments are Cartesian lines and arcs)
     first = cm("to_nearest_demo_m")[np.array([e["start"] for e in errors]) == 0]
-    return {
+    out = {
         "segment_end_to_keypose_cm_median": round(float(np.median(cm("end_to_keypose_m"))), 3),
         "segment_end_to_keypose_cm_p90": round(float(np.percentile(cm("end_to_keypose_m"), 90)), 3),
         "segment_to_own_demo_cm_mean": round(float(np.mean(cm("to_own_demo_m"))), 3),
@@ -101,6 +108,17 @@ def segment_summary(errors: list[dict]) -> dict:
         "segment_max_step_cm_median": round(float(np.median(cm("max_step_m"))), 3),
         "segment_path_length_ratio_median": round(float(np.median([e["path_length_ratio"] for e in errors])), 3),
     }
+    # how fast it turns: the largest turn between waypoints, beside its demo segment's; the
+    # share of segments the executor's speed check refuses on it; and the share whose largest
+    # turn is the step off the start or onto the end (the waypoints inpainting holds)
+    turn = np.array([e["max_turn_deg"] for e in errors])
+    out.update({
+        "segment_max_turn_deg_median": round(float(np.median(turn)), 3),
+        "demo_segment_max_turn_deg_median": round(float(np.median([e["demo_max_turn_deg"] for e in errors])), 3),
+        "segment_turn_over_limit_share": round(float(np.mean(turn > MAX_TURN_PER_WAYPOINT_DEG)), 3),
+        "segment_max_turn_at_ends_share": round(float(np.mean([e["max_turn_at_ends"] for e in errors])), 3),
+    })
+    return out
 
 
 def train(args) -> int:
@@ -203,7 +221,10 @@ def describe_open_loop(s: dict) -> str:
                  + (f"; first segments (free moves) to the nearest demo {s['first_segment_to_nearest_demo_cm_mean']:.2f} cm"
                     if s.get("first_segment_to_nearest_demo_cm_mean") is not None else "")
                  + f"\nsegment shape: longest waypoint step median {s['segment_max_step_cm_median']:.2f} cm; path length "
-                 f"{s['segment_path_length_ratio_median']:.2f}x its demo segment's (median)")
+                 f"{s['segment_path_length_ratio_median']:.2f}x its demo segment's (median); largest turn between waypoints "
+                 f"median {s['segment_max_turn_deg_median']:.1f} deg (its demo's {s['demo_segment_max_turn_deg_median']:.1f}), "
+                 f"over the speed limit in {100 * s['segment_turn_over_limit_share']:.0f}%, at a held end in "
+                 f"{100 * s['segment_max_turn_at_ends_share']:.0f}%")
     return text
 
 

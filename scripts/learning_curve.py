@@ -94,7 +94,8 @@ def main(argv=None) -> int:
             e = run_json(["eval-keyposes", "--checkpoint", str(snap), "--demos", *args.valid_demos], log)
             open_loop = {"valid_pos_cm_median": e["position_error_cm_median"], "valid_pos_cm_p90": e["position_error_cm_p90"],
                          "valid_rot_deg_median": e["rotation_error_deg_median"], "valid_gripper_accuracy": e["gripper_accuracy"]}
-            for k in ("segment_to_own_demo_cm_mean", "segment_max_step_cm_median", "segment_path_length_ratio_median"):
+            for k in ("segment_to_own_demo_cm_mean", "segment_max_step_cm_median", "segment_path_length_ratio_median",
+                      "segment_max_turn_deg_median", "segment_turn_over_limit_share", "segment_max_turn_at_ends_share"):
                 if k in e:  # methods with a denoiser: the shape of its segments on the validation demos
                     open_loop[f"valid_{k}"] = e[k]
             if "keyframe_views" in e:

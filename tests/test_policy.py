@@ -187,6 +187,9 @@ def test_cli_train_eval_keyposes_and_bench(demo_dir, tmp_path):
     v = json.loads(r.stdout)["validation"]
     assert v["segment_end_to_keypose_cm_median"] >= 0 and v["segment_to_nearest_demo_cm_mean"] <= v["segment_to_own_demo_cm_mean"]
     assert v["segment_max_step_cm_median"] > 0 and v["segment_path_length_ratio_median"] > 0
+    # how it turns, beside its demo: an untrained denoiser's segments turn far faster than the demos'
+    assert v["segment_max_turn_deg_median"] > v["demo_segment_max_turn_deg_median"] >= 0
+    assert 0 <= v["segment_turn_over_limit_share"] <= 1 and 0 <= v["segment_max_turn_at_ends_share"] <= 1
     r = run("bench", "policy", "--preset", "smoke", "--method", "chained_diffuser", "--repeats", "1", "--json")
     assert r.returncode == 0 and json.loads(r.stdout)["median_s"]["denoising_s"] > 0, r.stderr[-2000:]
     # the same weights sampled by DDIM in a few steps: segments open loop and latency
@@ -226,14 +229,15 @@ def test_every_trajectory_method_trains_jointly_and_returns_segments(demo_dir, t
 
 
 def test_denoiser_only_trains_the_denoiser_alone_from_a_keypose_checkpoint(demo_dir, trained, tmp_path):
-    """training.denoiser_only: the encoder and keypose head keep the --init-from checkpoint's
-    weights bit for bit, the denoiser's change, a stop and resume equals the uninterrupted
-    run (each sample's inputs computed again give the same), and what it cannot do is said."""
+    """training.denoiser_only (here with keypose_noise): the encoder and keypose head keep the
+    --init-from checkpoint's weights bit for bit, the denoiser's change, a stop and resume
+    equals the uninterrupted run (each sample's inputs computed again give the same), and
+    what it cannot do is said."""
     from safetensors.numpy import load_file
 
     head, _, _ = trained
     cfg = cp.default_config("smoke", "chained_diffuser")
-    cfg["training"].update(steps=6, log_every=3, checkpoint_every=3, denoiser_only=True, segment_share=0.5)
+    cfg["training"].update(steps=6, log_every=3, checkpoint_every=3, denoiser_only=True, segment_share=0.5, keypose_noise=[0.02, 10.0])
     cfg["diffuser"]["prediction_type"] = "sample"
     whole, part = tmp_path / "whole", tmp_path / "part"
     reports = []
@@ -262,6 +266,10 @@ def test_denoiser_only_trains_the_denoiser_alone_from_a_keypose_checkpoint(demo_
     planner = cp.default_config("smoke", "act3d_planner")
     planner["training"]["denoiser_only"] = True
     with pytest.raises(ValueError, match="denoiser_only.*no denoiser"):
+        cp.validate_config(planner)
+    planner = cp.default_config("smoke", "act3d_planner")
+    planner["training"]["keypose_noise"] = [0.01, 0.0]
+    with pytest.raises(ValueError, match="keypose_noise"):
         cp.validate_config(planner)
 
 

@@ -8,8 +8,10 @@
 //!   world;
 //! - Gaussian noise on the proprioception's TCP position and a random-axis rotation of its
 //!   orientation.
-//! Targets (keypose, segment) are never changed. Draws come from the caller's `Rng`, so a
-//! step's augmentation is a pure function of (training seed, step).
+//! Targets (keypose, segment) are never changed by these. Apart from them, for the denoiser
+//! (`training.keypose_noise`): the keypose it is conditioned on perturbed the same way, and
+//! its target segment bent to end there (`retarget_segments`). Draws come from the caller's
+//! `Rng`, so a step's augmentation is a pure function of (training seed, step).
 
 use nalgebra::{Quaternion, Unit, UnitQuaternion, Vector3};
 use tch::{Kind, Tensor};
@@ -72,13 +74,14 @@ pub fn crop_views(images: &Tensor, depth: &Tensor, intrinsics: &Tensor, crops: &
     (rgb, d, k)
 }
 
-/// Proprioception (B, 8: xyz, quaternion wxyz, gripper) with Gaussian noise of
-/// `position_std` metres per axis on xyz and the orientation turned by a rotation about a
-/// uniformly random axis whose angle is Gaussian with `rotation_std_deg` degrees; the
-/// quaternion is kept unit with w >= 0, as the executor reports it; the gripper is unchanged.
-pub fn perturb_proprio(proprio: &Tensor, rng: &mut Rng, position_std: f64, rotation_std_deg: f64) -> Tensor {
-    let b = proprio.size()[0];
-    let rows: Vec<f32> = Vec::<f32>::try_from(proprio.to_kind(Kind::Float).to_device(tch::Device::Cpu).contiguous().view([-1])).expect("proprio is a float tensor");
+/// Poses (B, 8: xyz, quaternion wxyz, gripper: the proprioception, or a keypose) with
+/// Gaussian noise of `position_std` metres per axis on xyz and the orientation turned by a
+/// rotation about a uniformly random axis whose angle is Gaussian with `rotation_std_deg`
+/// degrees; the quaternion is kept unit with w >= 0, as the executor reports it; the gripper
+/// is unchanged.
+pub fn perturb_poses(poses: &Tensor, rng: &mut Rng, position_std: f64, rotation_std_deg: f64) -> Tensor {
+    let b = poses.size()[0];
+    let rows = float_rows(poses);
     let mut out = Vec::with_capacity(rows.len());
     for r in rows.chunks(8) {
         let mut p = [r[0] as f64, r[1] as f64, r[2] as f64];
@@ -96,7 +99,44 @@ pub fn perturb_proprio(proprio: &Tensor, rng: &mut Rng, position_std: f64, rotat
         let sign = if c[3] < 0.0 { -1.0 } else { 1.0 };
         out.extend([p[0], p[1], p[2], sign * c[3], sign * c[0], sign * c[1], sign * c[2], r[7] as f64].map(|v| v as f32));
     }
-    Tensor::from_slice(&out).view([b, 8]).to_device(proprio.device())
+    Tensor::from_slice(&out).view([b, 8]).to_device(poses.device())
+}
+
+fn float_rows(t: &Tensor) -> Vec<f32> {
+    Vec::<f32>::try_from(t.to_kind(Kind::Float).to_device(tch::Device::Cpu).contiguous().view([-1])).expect("a float tensor")
+}
+
+fn quaternion(r: &[f32]) -> UnitQuaternion<f64> {
+    UnitQuaternion::from_quaternion(Quaternion::new(r[0] as f64, r[1] as f64, r[2] as f64, r[3] as f64))
+}
+
+/// Segments (B, S, 8) bent to end at `ends` (B, 8): waypoint i of S moves by i / (S - 1) of
+/// the end's offset (position) and turns by that fraction of the rotation taking the old
+/// end's orientation to the new one (world frame, the shorter way round), so the first
+/// waypoint stays, the last becomes the end and each step changes by 1 / (S - 1) of the
+/// offset. Gripper values are unchanged.
+pub fn retarget_segments(segments: &Tensor, ends: &Tensor) -> Tensor {
+    let size = segments.size();
+    let (b, s) = (size[0] as usize, size[1] as usize);
+    let (seg, end) = (float_rows(segments), float_rows(ends));
+    let mut out = Vec::with_capacity(seg.len());
+    for i in 0..b {
+        let rows = &seg[i * s * 8..(i + 1) * s * 8];
+        let (old, new) = (&rows[(s - 1) * 8..], &end[i * 8..(i + 1) * 8]);
+        let offset: [f64; 3] = std::array::from_fn(|a| (new[a] - old[a]) as f64);
+        let mut turn = quaternion(&new[3..7]) * quaternion(&old[3..7]).inverse();
+        if turn.w < 0.0 {
+            turn = UnitQuaternion::from_quaternion(-turn.into_inner());
+        }
+        for (j, r) in rows.chunks(8).enumerate() {
+            let w = j as f64 / (s - 1).max(1) as f64;
+            let q = turn.powf(w) * quaternion(&r[3..7]);
+            let c = q.into_inner().coords; // (x, y, z, w)
+            let p: [f64; 3] = std::array::from_fn(|a| r[a] as f64 + w * offset[a]);
+            out.extend([p[0], p[1], p[2], c[3], c[0], c[1], c[2], r[7] as f64].map(|v| v as f32));
+        }
+    }
+    Tensor::from_slice(&out).view([b as i64, s as i64, 8]).to_device(segments.device())
 }
 
 #[cfg(test)]
@@ -161,13 +201,42 @@ mod tests {
         assert_eq!(i2.get(0).get(8).get(8).get(0).int64_value(&[]), 200);
     }
 
+    /// A straight segment bent onto a new end: the first waypoint stays, the last is the new
+    /// end, each step's position and turn change by 1 / (S - 1) of the end's offset and turn.
+    #[test]
+    fn retargeted_segments_start_where_they_did_and_end_at_the_new_end() {
+        let s = 5;
+        let q0 = UnitQuaternion::from_axis_angle(&Vector3::x_axis(), 0.3);
+        let c = q0.into_inner().coords;
+        let rows: Vec<f32> = (0..s).flat_map(|i| [0.1 * i as f32, 0.0, 0.2, c[3] as f32, c[0] as f32, c[1] as f32, c[2] as f32, 1.0]).collect();
+        let seg = Tensor::from_slice(&rows).view([1, s, 8]);
+        let turn = UnitQuaternion::from_axis_angle(&Vector3::z_axis(), 0.4);
+        let e = (turn * q0).into_inner().coords;
+        let end = Tensor::from_slice(&[0.4f32, 0.08, 0.16, e[3] as f32, e[0] as f32, e[1] as f32, e[2] as f32, 0.0]).view([1, 8]);
+        let out = float_rows(&retarget_segments(&seg, &end));
+        let pose = |j: usize| &out[j * 8..(j + 1) * 8];
+        assert_eq!(pose(0), &rows[..8], "the start stays");
+        let last = pose(s as usize - 1);
+        for (a, want) in [0.4f32, 0.08, 0.16].iter().enumerate() {
+            assert!((last[a] - want).abs() < 1e-6, "end position {last:?}");
+        }
+        assert!(quaternion(&last[3..7]).angle_to(&(turn * q0)) < 1e-5, "end orientation");
+        assert_eq!(last[7], 1.0, "the gripper is the segment's");
+        for j in 1..s as usize {
+            let (p, q) = (pose(j - 1), pose(j));
+            assert!(((q[1] - p[1]) - 0.02).abs() < 1e-6, "y step {j}");
+            let step = quaternion(&q[3..7]) * quaternion(&p[3..7]).inverse();
+            assert!((step.angle() - 0.1).abs() < 1e-5, "turn step {j}: {}", step.angle());
+        }
+    }
+
     #[test]
     fn proprio_noise_has_the_asked_spread_and_keeps_unit_quaternions() {
         let b = 4000;
         let row = [0.1f32, -0.2, 0.3, 0.0, 1.0, 0.0, 0.0, 0.7];
         let proprio = Tensor::from_slice(&row).view([1, 8]).repeat([b, 1]);
         let mut rng = Rng::new(3, 4);
-        let out = perturb_proprio(&proprio, &mut rng, 0.01, 3.0);
+        let out = perturb_poses(&proprio, &mut rng, 0.01, 3.0);
         let v = Vec::<f32>::try_from(out.view([-1])).unwrap();
         let (mut dx2, mut angle2) = (0.0, 0.0);
         for r in v.chunks(8) {
@@ -183,7 +252,7 @@ mod tests {
         let ang_rms = (angle2 / b as f64).sqrt();
         assert!((pos_std - 0.01).abs() < 0.001, "position std {pos_std}");
         assert!((ang_rms - 3.0).abs() < 0.3, "rotation angle rms {ang_rms}");
-        let none = perturb_proprio(&proprio, &mut rng, 0.0, 0.0);
+        let none = perturb_poses(&proprio, &mut rng, 0.0, 0.0);
         assert!(none.allclose(&proprio, 1e-6, 1e-6, false));
     }
 }

@@ -170,6 +170,14 @@ pub struct TrainConfig {
     /// Off in every preset (checkpoints written before it existed load as off).
     #[serde(default)]
     pub denoiser_only: bool,
+    /// [position std (m), rotation std (degrees)] of the noise on the keypose the denoiser is
+    /// conditioned on (the keypose head's prediction), with its target segment bent to end at
+    /// the noisy keypose (augment::retarget_segments): the ends inpainting holds then always
+    /// are the conditioning keypose, as in closed loop, where the head's keypose is off by
+    /// more than on its own training samples. [0, 0]: off, in every preset (checkpoints
+    /// written before it existed load as off).
+    #[serde(default)]
+    pub keypose_noise: [f64; 2],
 }
 
 /// Training-time augmentation of each batch (crate::augment), drawn per sample and view from
@@ -287,6 +295,7 @@ impl Config {
                     augment: AugmentConfig::default(),
                     segment_share: 0.0,
                     denoiser_only: false,
+                    keypose_noise: [0.0, 0.0],
                 },
             },
             "cpu" => Config {
@@ -323,6 +332,7 @@ impl Config {
                     augment: AugmentConfig::default(),
                     segment_share: 0.0,
                     denoiser_only: false,
+                    keypose_noise: [0.0, 0.0],
                 },
             },
             "paper" => Config {
@@ -361,6 +371,7 @@ impl Config {
                     augment: AugmentConfig::default(),
                     segment_share: 0.0,
                     denoiser_only: false,
+                    keypose_noise: [0.0, 0.0],
                 },
             },
             other => return Err(ConfigError(format!("unknown preset '{other}'; presets: {}", PRESETS.join(", ")))),
@@ -550,6 +561,13 @@ impl Config {
         }
         if !(a.proprio_rotation_std_deg.is_finite() && (0.0..=45.0).contains(&a.proprio_rotation_std_deg)) {
             return err(format!("training.augment.proprio_rotation_std_deg: degrees in [0, 45], got {}", a.proprio_rotation_std_deg));
+        }
+        let [kp, kr] = t.keypose_noise;
+        if !(kp.is_finite() && kr.is_finite() && (0.0..=0.2).contains(&kp) && (0.0..=90.0).contains(&kr)) {
+            return err(format!("training.keypose_noise: [position std in metres in [0, 0.2], rotation std in degrees in [0, 90]], got {:?}", t.keypose_noise));
+        }
+        if t.keypose_noise != [0.0, 0.0] && !(self.has_diffuser() && self.has_keypose_head()) {
+            return err(format!("training.keypose_noise: perturbs the keypose a denoiser is conditioned on; method {} has none (set it to [0, 0])", self.method));
         }
         if t.denoiser_only {
             if !(self.has_diffuser() && self.has_keypose_head()) {

@@ -440,6 +440,12 @@ pub struct SegmentError {
     /// path length over its own demo segment's.
     pub max_step_m: f64,
     pub path_length_ratio: f64,
+    /// The largest turn between consecutive waypoints (degrees; at 10 Hz, 14.3 degrees is
+    /// the Panda's 2.5 rad/s), whether it is the step off the start or onto the end (the
+    /// waypoints inpainting holds), and the largest turn of its own demo segment.
+    pub max_turn_deg: f64,
+    pub max_turn_at_ends: bool,
+    pub demo_max_turn_deg: f64,
 }
 
 /// The distance (m) between the positions (first three values) of two poses.
@@ -452,6 +458,20 @@ fn steps(seg: &[[f64; 8]]) -> impl Iterator<Item = f64> + '_ {
     seg.windows(2).map(|w| position_distance(&w[0], &w[1]))
 }
 
+/// Turns between consecutive waypoints (degrees): the angle of the relative rotation of
+/// their quaternions (wxyz, values 3..7).
+fn turns(seg: &[[f64; 8]]) -> impl Iterator<Item = f64> + '_ {
+    seg.windows(2).map(|w| {
+        let dot: f64 = (3..7).map(|i| w[0][i] * w[1][i]).sum();
+        2.0 * dot.abs().min(1.0).acos().to_degrees()
+    })
+}
+
+/// The largest value of `values` and its index (0 for none).
+fn arg_max(values: impl Iterator<Item = f64>) -> (usize, f64) {
+    values.enumerate().fold((0, 0.0), |best, (i, v)| if v > best.1 { (i, v) } else { best })
+}
+
 fn mean_distance(a: &[[f64; 8]], b: &[[f64; 8]]) -> f64 {
     let d: f64 = a.iter().zip(b).map(|(p, q)| position_distance(p, q)).sum();
     d / a.len().max(1) as f64
@@ -461,6 +481,7 @@ fn segment_error(a: &KeyposeAction, s: &Sample, samples: &[Sample], has_keypose_
     let seg = a.segment.as_ref()?;
     let last = seg[seg.len() - 1];
     let k = if has_keypose_head { a.position } else { [s.keypose[0], s.keypose[1], s.keypose[2]] };
+    let (max_turn_from, max_turn_deg) = arg_max(turns(seg));
     Some(SegmentError {
         episode: s.episode.clone(),
         start: s.start,
@@ -470,6 +491,9 @@ fn segment_error(a: &KeyposeAction, s: &Sample, samples: &[Sample], has_keypose_
         max_step_m: steps(seg).fold(0.0, f64::max),
         // a demo segment that stays put (a grip in place) has no length to compare with
         path_length_ratio: steps(seg).sum::<f64>() / steps(&s.segment).sum::<f64>().max(1e-3),
+        max_turn_deg,
+        max_turn_at_ends: max_turn_from == 0 || max_turn_from + 2 == seg.len(),
+        demo_max_turn_deg: arg_max(turns(&s.segment)).1,
     })
 }
 

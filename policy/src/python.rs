@@ -591,7 +591,8 @@ fn segment_length(policy: &crate::policy::Policy) -> usize {
 /// Open-loop errors of a checkpoint on every sample of the demo folders, from one
 /// prediction pass: a dict with `method`, `keypose` (a list of dicts: episode, start, view,
 /// position_error_m, stage_position_errors_m, rotation_error_deg, gripper_correct) and `segment` (episode, start,
-/// end_to_keypose_m, to_own_demo_m, to_nearest_demo_m, max_step_m, path_length_ratio; None
+/// end_to_keypose_m, to_own_demo_m, to_nearest_demo_m, max_step_m, path_length_ratio,
+/// max_turn_deg, max_turn_at_ends, demo_max_turn_deg; None
 /// for act3d_planner).
 #[pyfunction]
 #[pyo3(signature = (checkpoint, demos, ghost_points = None, batch_size = 8, sampling_steps = None))]

@@ -492,7 +492,7 @@ fn augment_batch(b: &mut TrainRows, a: &AugmentConfig, coarse_stride: i64, rng: 
         b.images = images.view([n, c, h, w, 3]);
     }
     if a.perturbs_proprio() {
-        b.proprio = augment::perturb_proprio(&b.proprio, rng, a.proprio_position_std, a.proprio_rotation_std_deg);
+        b.proprio = augment::perturb_poses(&b.proprio, rng, a.proprio_position_std, a.proprio_rotation_std_deg);
     }
 }
 
@@ -524,7 +524,7 @@ impl Trainer<'_> {
         laps.lap("data assembly");
         augment_batch(&mut b, &cfg.training.augment, cfg.coarse_stride, &mut Rng::new(cfg.training.seed ^ AUGMENT_STREAM, step as u64));
         laps.lap("augmentation");
-        let (target, seg) = (&b.keyposes, &b.segments);
+        let target = &b.keyposes;
         let mut rng = Rng::new(cfg.training.seed, step as u64);
         let encoded = policy.model.encode_lifted(&b.images, b.lifted, &b.proprio, &b.instruction, &b.instruction_mask, laps);
         let (scene, leaves) = if split_backward { encoded.detached() } else { (encoded, Vec::new()) };
@@ -552,8 +552,9 @@ impl Trainer<'_> {
                     predicted_keypose = Some(k);
                     laps.lap("keypose prediction for the denoiser (no grad)");
                 }
-                let ctx = d.context(&SceneTokens::of(&scene), predicted_keypose.as_ref(), &workspace);
-                let (mse, grip) = d.loss(&mut rng, &ctx, seg, &b.segment_weights, &workspace, cfg.method == "act3d_regression");
+                let (keypose, seg) = noisy_conditioning(&cfg.training, predicted_keypose, &b.segments, step);
+                let ctx = d.context(&SceneTokens::of(&scene), keypose.as_ref(), &workspace);
+                let (mse, grip) = d.loss(&mut rng, &ctx, &seg, &b.segment_weights, &workspace, cfg.method == "act3d_regression");
                 let term = &mse * dcfg.diffusion_weight + &grip * dcfg.gripper_weight;
                 loss = loss + &term;
                 backward_parts.push(("denoiser backward", term));
@@ -602,7 +603,7 @@ impl Trainer<'_> {
         let idx = Tensor::from_slice(&idx.iter().map(|&i| i as i64).collect::<Vec<_>>());
         let tokens = ds.tokens.select(&idx, device);
         let keypose = ds.keyposes.as_ref().map(|k| k.index_select(0, &idx).to_device(device));
-        let segments = ds.segments.index_select(0, &idx).to_device(device);
+        let (keypose, segments) = noisy_conditioning(&cfg.training, keypose, &ds.segments.index_select(0, &idx).to_device(device), step);
         let weights = Tensor::ones([idx.size()[0]], (tch::Kind::Float, device));
         laps.lap("data assembly");
         let mut rng = Rng::new(cfg.training.seed, step as u64);
@@ -617,6 +618,25 @@ impl Trainer<'_> {
         self.opt.step();
         laps.lap("optimizer step");
         Ok(vec![("diffusion", mse), ("segment_gripper", grip), ("total", loss)])
+    }
+}
+
+/// The stream of `training.keypose_noise`'s draws.
+const KEYPOSE_NOISE_STREAM: u64 = 0x4E01_5E00;
+
+/// The keypose (B, 8) the denoiser is conditioned on and its target segments (B, S, 8): with
+/// `training.keypose_noise` on, the keypose perturbed (augment::perturb_poses) and the
+/// segments bent to end at it (augment::retarget_segments); else both as given.
+fn noisy_conditioning(training: &TrainConfig, keypose: Option<Tensor>, segments: &Tensor, step: i64) -> (Option<Tensor>, Tensor) {
+    let [position_std, rotation_std_deg] = training.keypose_noise;
+    match keypose {
+        Some(k) if training.keypose_noise != [0.0, 0.0] => {
+            let mut rng = Rng::new(training.seed ^ KEYPOSE_NOISE_STREAM, step as u64);
+            let noisy = augment::perturb_poses(&k, &mut rng, position_std, rotation_std_deg);
+            let bent = augment::retarget_segments(segments, &noisy);
+            (Some(noisy), bent)
+        }
+        k => (k, segments.shallow_clone()),
     }
 }
 
