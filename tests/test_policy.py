@@ -212,7 +212,9 @@ def test_cli_train_eval_keyposes_and_bench(demo_dir, tmp_path):
 @pytest.mark.parametrize("method", ["chained_diffuser", "act3d_regression", "openloop_diffusion"])
 def test_every_trajectory_method_trains_jointly_and_returns_segments(demo_dir, tmp_path, method):
     cfg = cp.default_config("smoke", method)
-    cfg["training"].update(steps=14, log_every=7, checkpoint_every=14)
+    cfg["training"].update(steps=14, log_every=7, checkpoint_every=14, start_noise=[0.01, 5.0])
+    if method != "openloop_diffusion":  # a keypose to perturb
+        cfg["training"]["keypose_noise"] = [0.02, 10.0]
     reports = []
     cp.train(cfg, [str(demo_dir)], str(tmp_path / method), progress=reports.append)
     # Eq. 7's schedule: keypose terms first, the diffusion term joins after keypose_steps
@@ -237,7 +239,7 @@ def test_denoiser_only_trains_the_denoiser_alone_from_a_keypose_checkpoint(demo_
 
     head, _, _ = trained
     cfg = cp.default_config("smoke", "chained_diffuser")
-    cfg["training"].update(steps=6, log_every=3, checkpoint_every=3, denoiser_only=True, segment_share=0.5, keypose_noise=[0.02, 10.0])
+    cfg["training"].update(steps=6, log_every=3, checkpoint_every=3, denoiser_only=True, segment_share=0.5, keypose_noise=[0.02, 10.0], start_noise=[0.01, 5.0])
     cfg["diffuser"]["prediction_type"] = "sample"
     whole, part = tmp_path / "whole", tmp_path / "part"
     reports = []

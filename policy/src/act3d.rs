@@ -659,6 +659,11 @@ impl Act3d {
 
     /// `encode` with the token positions already lifted (`LiftedPoints`), its parts timed:
     /// images (B, C, H, W, 3) uint8, proprio (B, 8), instruction (B, L, D) and its mask.
+    /// The proprio token (B, 1, F) of proprioception rows (B, 8); it sits at the TCP's xyz.
+    pub fn proprio_token(&self, proprio: &Tensor) -> Tensor {
+        self.proprio2.forward(&self.proprio1.forward(&proprio.to_kind(Kind::Float)).relu()).unsqueeze(1)
+    }
+
     pub fn encode_lifted(&self, images: &Tensor, lifted: LiftedPoints, proprio: &Tensor, instruction: &Tensor, instruction_mask: &Tensor, laps: &mut Laps) -> Scene {
         let s = images.size();
         let (b, c, h, w) = (s[0], s[1], s[2], s[3]);
@@ -681,7 +686,7 @@ impl Act3d {
         let fine_parent = fine_parents(c, h / FINE_STRIDE, w / FINE_STRIDE, images.device());
         laps.lap("FPN forward + tokens");
         let proprio = proprio.to_kind(Kind::Float);
-        let proprio_tok = self.proprio2.forward(&self.proprio1.forward(&proprio).relu()).unsqueeze(1);
+        let proprio_tok = self.proprio_token(&proprio);
         let scene = Scene {
             coarse,
             coarse_xyz: lifted.coarse_xyz,

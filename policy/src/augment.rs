@@ -110,29 +110,35 @@ fn quaternion(r: &[f32]) -> UnitQuaternion<f64> {
     UnitQuaternion::from_quaternion(Quaternion::new(r[0] as f64, r[1] as f64, r[2] as f64, r[3] as f64))
 }
 
-/// Segments (B, S, 8) bent to end at `ends` (B, 8): waypoint i of S moves by i / (S - 1) of
-/// the end's offset (position) and turns by that fraction of the rotation taking the old
-/// end's orientation to the new one (world frame, the shorter way round), so the first
-/// waypoint stays, the last becomes the end and each step changes by 1 / (S - 1) of the
-/// offset. Gripper values are unchanged.
-pub fn retarget_segments(segments: &Tensor, ends: &Tensor) -> Tensor {
+/// The offset (xyz) and turn (world frame, the shorter way round) taking pose `old` to `new`.
+fn offset_and_turn(old: &[f32], new: &[f32]) -> ([f64; 3], UnitQuaternion<f64>) {
+    let offset = std::array::from_fn(|a| (new[a] - old[a]) as f64);
+    let turn = quaternion(&new[3..7]) * quaternion(&old[3..7]).inverse();
+    (offset, if turn.w < 0.0 { UnitQuaternion::from_quaternion(-turn.into_inner()) } else { turn })
+}
+
+/// Segments (B, S, 8) bent to start at `starts` and end at `ends` (B, 8 each; None: that end
+/// stays): waypoint i of S moves by (1 - w) of the start's offset plus w of the end's, w = i /
+/// (S - 1), and turns by those fractions of the rotations taking the old start's and end's
+/// orientations to the new ones (world frame, the shorter way round). So the first waypoint
+/// becomes the start, the last the end, and each step changes by 1 / (S - 1) of the offsets.
+/// Gripper values are unchanged.
+pub fn retarget_segments(segments: &Tensor, starts: Option<&Tensor>, ends: Option<&Tensor>) -> Tensor {
     let size = segments.size();
     let (b, s) = (size[0] as usize, size[1] as usize);
-    let (seg, end) = (float_rows(segments), float_rows(ends));
+    let seg = float_rows(segments);
+    let (starts, ends) = (starts.map(float_rows), ends.map(float_rows));
+    let none = ([0.0; 3], UnitQuaternion::identity());
     let mut out = Vec::with_capacity(seg.len());
     for i in 0..b {
         let rows = &seg[i * s * 8..(i + 1) * s * 8];
-        let (old, new) = (&rows[(s - 1) * 8..], &end[i * 8..(i + 1) * 8]);
-        let offset: [f64; 3] = std::array::from_fn(|a| (new[a] - old[a]) as f64);
-        let mut turn = quaternion(&new[3..7]) * quaternion(&old[3..7]).inverse();
-        if turn.w < 0.0 {
-            turn = UnitQuaternion::from_quaternion(-turn.into_inner());
-        }
+        let (start_offset, start_turn) = starts.as_ref().map_or(none, |v| offset_and_turn(&rows[..8], &v[i * 8..(i + 1) * 8]));
+        let (end_offset, end_turn) = ends.as_ref().map_or(none, |v| offset_and_turn(&rows[(s - 1) * 8..], &v[i * 8..(i + 1) * 8]));
         for (j, r) in rows.chunks(8).enumerate() {
             let w = j as f64 / (s - 1).max(1) as f64;
-            let q = turn.powf(w) * quaternion(&r[3..7]);
+            let q = start_turn.powf(1.0 - w) * end_turn.powf(w) * quaternion(&r[3..7]);
             let c = q.into_inner().coords; // (x, y, z, w)
-            let p: [f64; 3] = std::array::from_fn(|a| r[a] as f64 + w * offset[a]);
+            let p: [f64; 3] = std::array::from_fn(|a| r[a] as f64 + (1.0 - w) * start_offset[a] + w * end_offset[a]);
             out.extend([p[0], p[1], p[2], c[3], c[0], c[1], c[2], r[7] as f64].map(|v| v as f32));
         }
     }
@@ -213,7 +219,7 @@ mod tests {
         let turn = UnitQuaternion::from_axis_angle(&Vector3::z_axis(), 0.4);
         let e = (turn * q0).into_inner().coords;
         let end = Tensor::from_slice(&[0.4f32, 0.08, 0.16, e[3] as f32, e[0] as f32, e[1] as f32, e[2] as f32, 0.0]).view([1, 8]);
-        let out = float_rows(&retarget_segments(&seg, &end));
+        let out = float_rows(&retarget_segments(&seg, None, Some(&end)));
         let pose = |j: usize| &out[j * 8..(j + 1) * 8];
         assert_eq!(pose(0), &rows[..8], "the start stays");
         let last = pose(s as usize - 1);
@@ -228,6 +234,16 @@ mod tests {
             let step = quaternion(&q[3..7]) * quaternion(&p[3..7]).inverse();
             assert!((step.angle() - 0.1).abs() < 1e-5, "turn step {j}: {}", step.angle());
         }
+        // both ends moved: the first waypoint is the new start, the last the new end
+        let spin = UnitQuaternion::from_axis_angle(&Vector3::y_axis(), -0.5);
+        let t = (spin * q0).into_inner().coords;
+        let start = Tensor::from_slice(&[-0.1f32, 0.05, 0.25, t[3] as f32, t[0] as f32, t[1] as f32, t[2] as f32, 0.0]).view([1, 8]);
+        let out = float_rows(&retarget_segments(&seg, Some(&start), Some(&end)));
+        let (first, last) = (&out[..8], &out[(s as usize - 1) * 8..]);
+        for (a, (f, l)) in [(-0.1f32, 0.4f32), (0.05, 0.08), (0.25, 0.16)].iter().enumerate() {
+            assert!((first[a] - f).abs() < 1e-6 && (last[a] - l).abs() < 1e-6, "ends {first:?} {last:?}");
+        }
+        assert!(quaternion(&first[3..7]).angle_to(&(spin * q0)) < 1e-5 && quaternion(&last[3..7]).angle_to(&(turn * q0)) < 1e-5);
     }
 
     #[test]

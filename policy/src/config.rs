@@ -178,6 +178,13 @@ pub struct TrainConfig {
     /// written before it existed load as off).
     #[serde(default)]
     pub keypose_noise: [f64; 2],
+    /// The same at the other end, for methods with a denoiser: [position std (m), rotation
+    /// std (degrees)] of the noise on the current pose a segment starts from (the
+    /// proprioception, and so the proprio token and the start inpainting holds), with the
+    /// target segment bent to start there: closed loop starts each segment wherever the last
+    /// one left the hand, off the demo's pose by the last keypose's error. [0, 0]: off.
+    #[serde(default)]
+    pub start_noise: [f64; 2],
 }
 
 /// Training-time augmentation of each batch (crate::augment), drawn per sample and view from
@@ -296,6 +303,7 @@ impl Config {
                     segment_share: 0.0,
                     denoiser_only: false,
                     keypose_noise: [0.0, 0.0],
+                    start_noise: [0.0, 0.0],
                 },
             },
             "cpu" => Config {
@@ -333,6 +341,7 @@ impl Config {
                     segment_share: 0.0,
                     denoiser_only: false,
                     keypose_noise: [0.0, 0.0],
+                    start_noise: [0.0, 0.0],
                 },
             },
             "paper" => Config {
@@ -372,6 +381,7 @@ impl Config {
                     segment_share: 0.0,
                     denoiser_only: false,
                     keypose_noise: [0.0, 0.0],
+                    start_noise: [0.0, 0.0],
                 },
             },
             other => return Err(ConfigError(format!("unknown preset '{other}'; presets: {}", PRESETS.join(", ")))),
@@ -562,12 +572,16 @@ impl Config {
         if !(a.proprio_rotation_std_deg.is_finite() && (0.0..=45.0).contains(&a.proprio_rotation_std_deg)) {
             return err(format!("training.augment.proprio_rotation_std_deg: degrees in [0, 45], got {}", a.proprio_rotation_std_deg));
         }
-        let [kp, kr] = t.keypose_noise;
-        if !(kp.is_finite() && kr.is_finite() && (0.0..=0.2).contains(&kp) && (0.0..=90.0).contains(&kr)) {
-            return err(format!("training.keypose_noise: [position std in metres in [0, 0.2], rotation std in degrees in [0, 90]], got {:?}", t.keypose_noise));
+        for (name, [position, rotation]) in [("keypose_noise", t.keypose_noise), ("start_noise", t.start_noise)] {
+            if !(position.is_finite() && rotation.is_finite() && (0.0..=0.2).contains(&position) && (0.0..=90.0).contains(&rotation)) {
+                return err(format!("training.{name}: [position std in metres in [0, 0.2], rotation std in degrees in [0, 90]], got {:?}", [position, rotation]));
+            }
         }
         if t.keypose_noise != [0.0, 0.0] && !(self.has_diffuser() && self.has_keypose_head()) {
             return err(format!("training.keypose_noise: perturbs the keypose a denoiser is conditioned on; method {} has none (set it to [0, 0])", self.method));
+        }
+        if t.start_noise != [0.0, 0.0] && !self.has_diffuser() {
+            return err(format!("training.start_noise: perturbs the pose a denoiser's segment starts from; method {} has no denoiser (set it to [0, 0])", self.method));
         }
         if t.denoiser_only {
             if !(self.has_diffuser() && self.has_keypose_head()) {

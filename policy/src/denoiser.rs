@@ -132,6 +132,11 @@ impl SceneTokens {
         }
     }
 
+    /// The same tokens with the proprio token and its position replaced (B, 1, F), (B, 1, 3).
+    pub fn with_proprio(self, token: Tensor, xyz: Tensor) -> SceneTokens {
+        SceneTokens { proprio: token, proprio_xyz: xyz, ..self }
+    }
+
     /// Detached copies on the CPU, to be kept (no graph, no device memory).
     pub fn detached_cpu(&self) -> SceneTokens {
         self.map(|t| t.detach().to_device(tch::Device::Cpu))

@@ -403,6 +403,7 @@ struct DenoiserSet {
     tokens: SceneTokens,
     keyposes: Option<Tensor>, // (N, 8) xyz, wxyz, gripper
     segments: Tensor,         // (N, S, 8)
+    proprio: Tensor,          // (N, 8): `training.start_noise` perturbs it and recomputes its token
     len: usize,
 }
 
@@ -412,7 +413,7 @@ const DENOISER_SET_STREAM: u64 = 0xD0_5E70;
 impl DenoiserSet {
     fn build(cfg: &Config, policy: &Policy, set: &TrainSet) -> Result<DenoiserSet, PolicyError> {
         let device = policy.vs.device();
-        let (mut tokens, mut keyposes, mut segments) = (Vec::new(), Vec::new(), Vec::new());
+        let (mut tokens, mut keyposes, mut segments, mut proprio) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
         tch::no_grad(|| {
             for (i, chunk) in set.with_segment.chunks(16).enumerate() {
                 let b = set.batch(chunk, device);
@@ -424,6 +425,7 @@ impl DenoiserSet {
                 }
                 tokens.push(SceneTokens::of(&scene).detached_cpu());
                 segments.push(b.segments.to_device(Device::Cpu));
+                proprio.push(b.proprio.to_device(Device::Cpu));
             }
         });
         if tokens.is_empty() {
@@ -433,6 +435,7 @@ impl DenoiserSet {
             tokens: SceneTokens::cat(&tokens),
             keyposes: (!keyposes.is_empty()).then(|| Tensor::cat(&keyposes, 0)),
             segments: Tensor::cat(&segments, 0),
+            proprio: Tensor::cat(&proprio, 0),
             len: set.with_segment.len(),
         })
     }
@@ -524,6 +527,10 @@ impl Trainer<'_> {
         laps.lap("data assembly");
         augment_batch(&mut b, &cfg.training.augment, cfg.coarse_stride, &mut Rng::new(cfg.training.seed ^ AUGMENT_STREAM, step as u64));
         laps.lap("augmentation");
+        let start = perturbed_start(&cfg.training, policy.diffuser.is_some(), &b.proprio, step);
+        if let Some(p) = &start {
+            b.proprio = p.shallow_clone();
+        }
         let target = &b.keyposes;
         let mut rng = Rng::new(cfg.training.seed, step as u64);
         let encoded = policy.model.encode_lifted(&b.images, b.lifted, &b.proprio, &b.instruction, &b.instruction_mask, laps);
@@ -552,7 +559,7 @@ impl Trainer<'_> {
                     predicted_keypose = Some(k);
                     laps.lap("keypose prediction for the denoiser (no grad)");
                 }
-                let (keypose, seg) = noisy_conditioning(&cfg.training, predicted_keypose, &b.segments, step);
+                let (keypose, seg) = noisy_conditioning(&cfg.training, predicted_keypose, &b.segments, start.as_ref(), step);
                 let ctx = d.context(&SceneTokens::of(&scene), keypose.as_ref(), &workspace);
                 let (mse, grip) = d.loss(&mut rng, &ctx, &seg, &b.segment_weights, &workspace, cfg.method == "act3d_regression");
                 let term = &mse * dcfg.diffusion_weight + &grip * dcfg.gripper_weight;
@@ -601,9 +608,14 @@ impl Trainer<'_> {
         let workspace = self.set.workspace;
         let idx = batch_indices(cfg.training.seed, step, cfg.training.batch_size as usize, ds.len);
         let idx = Tensor::from_slice(&idx.iter().map(|&i| i as i64).collect::<Vec<_>>());
-        let tokens = ds.tokens.select(&idx, device);
+        let mut tokens = ds.tokens.select(&idx, device);
+        let start = perturbed_start(&cfg.training, true, &ds.proprio.index_select(0, &idx).to_device(device), step);
+        if let Some(p) = &start {
+            let token = tch::no_grad(|| policy.model.proprio_token(p));
+            tokens = tokens.with_proprio(token, p.narrow(1, 0, 3).unsqueeze(1));
+        }
         let keypose = ds.keyposes.as_ref().map(|k| k.index_select(0, &idx).to_device(device));
-        let (keypose, segments) = noisy_conditioning(&cfg.training, keypose, &ds.segments.index_select(0, &idx).to_device(device), step);
+        let (keypose, segments) = noisy_conditioning(&cfg.training, keypose, &ds.segments.index_select(0, &idx).to_device(device), start.as_ref(), step);
         let weights = Tensor::ones([idx.size()[0]], (tch::Kind::Float, device));
         laps.lap("data assembly");
         let mut rng = Rng::new(cfg.training.seed, step as u64);
@@ -624,20 +636,35 @@ impl Trainer<'_> {
 /// The stream of `training.keypose_noise`'s draws.
 const KEYPOSE_NOISE_STREAM: u64 = 0x4E01_5E00;
 
+/// The stream of `training.start_noise`'s draws.
+const START_NOISE_STREAM: u64 = 0x57A7_0000;
+
+/// With `training.start_noise` on (and a denoiser), the proprioception (B, 8) perturbed
+/// (augment::perturb_poses): the pose the segments then start from.
+fn perturbed_start(training: &TrainConfig, has_denoiser: bool, proprio: &Tensor, step: i64) -> Option<Tensor> {
+    let [position_std, rotation_std_deg] = training.start_noise;
+    (has_denoiser && training.start_noise != [0.0, 0.0]).then(|| {
+        let mut rng = Rng::new(training.seed ^ START_NOISE_STREAM, step as u64);
+        augment::perturb_poses(proprio, &mut rng, position_std, rotation_std_deg)
+    })
+}
+
 /// The keypose (B, 8) the denoiser is conditioned on and its target segments (B, S, 8): with
 /// `training.keypose_noise` on, the keypose perturbed (augment::perturb_poses) and the
-/// segments bent to end at it (augment::retarget_segments); else both as given.
-fn noisy_conditioning(training: &TrainConfig, keypose: Option<Tensor>, segments: &Tensor, step: i64) -> (Option<Tensor>, Tensor) {
+/// segments bent to end at it, and with a perturbed `start` (`perturbed_start`) bent to start
+/// there (augment::retarget_segments); else both as given.
+fn noisy_conditioning(training: &TrainConfig, keypose: Option<Tensor>, segments: &Tensor, start: Option<&Tensor>, step: i64) -> (Option<Tensor>, Tensor) {
     let [position_std, rotation_std_deg] = training.keypose_noise;
-    match keypose {
+    let keypose = match keypose {
         Some(k) if training.keypose_noise != [0.0, 0.0] => {
             let mut rng = Rng::new(training.seed ^ KEYPOSE_NOISE_STREAM, step as u64);
-            let noisy = augment::perturb_poses(&k, &mut rng, position_std, rotation_std_deg);
-            let bent = augment::retarget_segments(segments, &noisy);
-            (Some(noisy), bent)
+            Some(augment::perturb_poses(&k, &mut rng, position_std, rotation_std_deg))
         }
-        k => (k, segments.shallow_clone()),
-    }
+        k => k,
+    };
+    let end = keypose.as_ref().filter(|_| training.keypose_noise != [0.0, 0.0]);
+    let segments = if start.is_some() || end.is_some() { augment::retarget_segments(segments, start, end) } else { segments.shallow_clone() };
+    (keypose, segments)
 }
 
 /// A loss that is not finite stops training with what to change.
