@@ -404,7 +404,6 @@ struct DenoiserSet {
     keyposes: Option<Tensor>, // (N, 8) xyz, wxyz, gripper
     segments: Tensor,         // (N, S, 8)
     proprio: Tensor,          // (N, 8): `training.start_noise` perturbs it and recomputes its token
-    len: usize,
 }
 
 /// The stream of the keyposes `DenoiserSet` conditions on.
@@ -436,19 +435,28 @@ impl DenoiserSet {
             keyposes: (!keyposes.is_empty()).then(|| Tensor::cat(&keyposes, 0)),
             segments: Tensor::cat(&segments, 0),
             proprio: Tensor::cat(&proprio, 0),
-            len: set.with_segment.len(),
         })
+    }
+
+    fn len(&self) -> usize {
+        self.segments.size()[0] as usize
+    }
+}
+
+/// The variables whose names `frozen` accepts get no gradient, so the optimizer (built
+/// after) holds none of their state.
+fn freeze_where(policy: &Policy, frozen: impl Fn(&str) -> bool) {
+    for (name, var) in policy.vs.variables() {
+        if frozen(&name) {
+            let _ = var.shallow_clone().set_requires_grad(false);
+        }
     }
 }
 
 /// Only the denoiser's weights train (`training.denoiser_only`): the encoder and the
-/// keypose head get no gradient, so the optimizer holds none of their state.
+/// keypose head are frozen.
 fn freeze_all_but_the_denoiser(policy: &Policy) {
-    for (name, var) in policy.vs.variables() {
-        if !name.starts_with("diffuser.") {
-            let _ = var.shallow_clone().set_requires_grad(false);
-        }
-    }
+    freeze_where(policy, |name| !name.starts_with("diffuser."));
 }
 
 /// A freshly initialised policy for training `cfg`: with the pretrained backbone if the
@@ -459,11 +467,7 @@ fn initial_policy(cfg: &Config, workspace: Workspace) -> Result<Policy, PolicyEr
         load_backbone(&policy.vs, Path::new(path))?;
     }
     if cfg.backbone.frozen {
-        for (name, var) in policy.vs.variables() {
-            if name.starts_with("backbone.") {
-                let _ = var.shallow_clone().set_requires_grad(false);
-            }
-        }
+        freeze_where(&policy, |name| name.starts_with("backbone."));
     }
     Ok(policy)
 }
@@ -606,7 +610,7 @@ impl Trainer<'_> {
         let (d, dcfg) = (policy.diffuser.as_ref().expect("validated: denoiser_only needs a denoiser"), cfg.diffuser.as_ref().expect("validated"));
         let device = policy.vs.device();
         let workspace = self.set.workspace;
-        let idx = batch_indices(cfg.training.seed, step, cfg.training.batch_size as usize, ds.len);
+        let idx = batch_indices(cfg.training.seed, step, cfg.training.batch_size as usize, ds.len());
         let idx = Tensor::from_slice(&idx.iter().map(|&i| i as i64).collect::<Vec<_>>());
         let mut tokens = ds.tokens.select(&idx, device);
         let start = perturbed_start(&cfg.training, true, &ds.proprio.index_select(0, &idx).to_device(device), step);
@@ -655,16 +659,12 @@ fn perturbed_start(training: &TrainConfig, has_denoiser: bool, proprio: &Tensor,
 /// there (augment::retarget_segments); else both as given.
 fn noisy_conditioning(training: &TrainConfig, keypose: Option<Tensor>, segments: &Tensor, start: Option<&Tensor>, step: i64) -> (Option<Tensor>, Tensor) {
     let [position_std, rotation_std_deg] = training.keypose_noise;
-    let keypose = match keypose {
-        Some(k) if training.keypose_noise != [0.0, 0.0] => {
-            let mut rng = Rng::new(training.seed ^ KEYPOSE_NOISE_STREAM, step as u64);
-            Some(augment::perturb_poses(&k, &mut rng, position_std, rotation_std_deg))
-        }
-        k => k,
-    };
-    let end = keypose.as_ref().filter(|_| training.keypose_noise != [0.0, 0.0]);
-    let segments = if start.is_some() || end.is_some() { augment::retarget_segments(segments, start, end) } else { segments.shallow_clone() };
-    (keypose, segments)
+    let noisy = keypose.as_ref().filter(|_| training.keypose_noise != [0.0, 0.0]).map(|k| {
+        let mut rng = Rng::new(training.seed ^ KEYPOSE_NOISE_STREAM, step as u64);
+        augment::perturb_poses(k, &mut rng, position_std, rotation_std_deg)
+    });
+    let segments = if start.is_some() || noisy.is_some() { augment::retarget_segments(segments, start, noisy.as_ref()) } else { segments.shallow_clone() };
+    (noisy.or(keypose), segments)
 }
 
 /// A loss that is not finite stops training with what to change.
