@@ -24,6 +24,10 @@ The spec is TOML:
     demo_perturbation = { posture_std = 0.3, position_std = 0.02, rotation_std_deg = 5.0 }
                                      # optional: DART-style demos (tasks.expert.Perturbation)
     demo_keyframe_views = { count = 3 }  # optional: perturbed keypose samples (harness.demos.KeyframeViews)
+    train_overrides = { "training.rotation_weight" = 10 }  # optional: config overrides for every training job
+
+    [method_overrides.chained_diffuser]  # optional: overrides for one method's training jobs (after train_overrides)
+    "training.denoiser_only" = true
 
 An ablation spec (it has a `factor`) varies one setting of one method on some tasks of a
 benchmark spec (`base`), reusing that benchmark's demos and trained checkpoints:
@@ -109,6 +113,13 @@ class Spec:
     demo_keyframe_views: dict = dataclasses.field(default_factory=dict)
     # config overrides for every training job, e.g. { "training.rotation_weight" = 10 }
     train_overrides: dict = dataclasses.field(default_factory=dict)
+    # config overrides for one method's training jobs, applied after train_overrides,
+    # e.g. { chained_diffuser = { "training.denoiser_only" = true } }
+    method_overrides: dict = dataclasses.field(default_factory=dict)
+
+    def overrides_for(self, method: str) -> dict:
+        """The config overrides of `method`'s training jobs: train_overrides, then its own."""
+        return {**self.train_overrides, **self.method_overrides.get(method, {})}
 
     @staticmethod
     def load(path: str | Path) -> "Spec":
@@ -133,14 +144,19 @@ class Spec:
         from harness.policy_cli import apply_override
         from tasks.expert import Perturbation
 
-        for method in [m for m in spec.methods if m != "expert"]:
+        learned = [m for m in spec.methods if m != "expert"]
+        for method, overrides in spec.method_overrides.items():
+            if method not in learned or not isinstance(overrides, dict):
+                raise ValueError(f"{path}: method_overrides.{method}: expected a table of config overrides for one of "
+                                 f"the spec's learned methods ({', '.join(learned)})")
+        for method in learned:
             cfg = cp.default_config(spec.preset, method)
             try:
-                for key, value in spec.train_overrides.items():
+                for key, value in spec.overrides_for(method).items():
                     apply_override(cfg, f"{key}={json.dumps(value)}")
                 cp.validate_config(cfg)
             except ValueError as e:
-                raise ValueError(f"{path}: train_overrides for {method}: {e}") from None
+                raise ValueError(f"{path}: train_overrides / method_overrides for {method}: {e}") from None
         try:
             Perturbation(**spec.demo_perturbation)
         except (TypeError, ValueError) as e:
@@ -194,7 +210,7 @@ def plan(spec: Spec) -> list[Job]:
                 jobs.append(Job("train", train_job_name(task, method, seed),
                                 {"task": task, "method": method, "preset": spec.preset, "seed": seed, "demos": demos,
                                  "out": checkpoint_dir(out, task, method, seed), "steps": spec.steps.get(method),
-                                 "init_from": init_from, "overrides": spec.train_overrides}, after))
+                                 "init_from": init_from, "overrides": spec.overrides_for(method)}, after))
         from tasks import registry
 
         cameras = [c for c in spec.cameras if c == "default" or registry.task_class(task).GROUP in spec.perturb_groups]
@@ -299,7 +315,7 @@ def plan_ablation(ab: Ablation) -> list[Job]:
                 jobs.append(Job("train", after, {"task": task, "method": ab.method, "preset": base.preset, "seed": seed,
                                                  "demos": str(Path(base.out) / "demos" / task), "out": ckpt,
                                                  "steps": ab.steps or base.steps.get(ab.method), "init_from": init_from,
-                                                 "overrides": {**base.train_overrides, ab.factor: value}}, deps))
+                                                 "overrides": {**base.overrides_for(ab.method), ab.factor: value}}, deps))
             jobs.append(Job("eval", f"eval {task} {arm} {ab.camera}",
                             {"task": task, "method": ab.method, "checkpoint": ckpt, "episodes": ab.episodes,
                              "camera_perturb": ab.camera == "perturbed", "results": str(Path(ab.out) / "results.sqlite"),

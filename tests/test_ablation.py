@@ -131,6 +131,18 @@ def test_spec_demo_settings_and_train_overrides_are_checked_and_reach_their_jobs
                                      "train", lambda j: j.args["overrides"] == {"training.rotation_weight": 10.0},
                                      {'{ "training.no_such" = 1 }': "training.no_such",
                                       '{ "training.rotation_weight" = -1.0 }': "train_overrides"})
+    # one method's overrides reach its own training jobs only, after train_overrides; checked against its config
+    spec = _write(tmp_path, "mo.toml", BASE.format(out=tmp_path / "mo") + 'train_overrides = { "training.rotation_weight" = 10.0 }\n'
+                  '[method_overrides.chained_diffuser]\n"training.rotation_weight" = 2.0\n"training.keypose_noise" = [0.02, 20]\n')
+    overrides = {j.args["method"]: j.args["overrides"] for j in sweep.plan(sweep.load(spec)) if j.kind == "train"}
+    assert overrides == {"act3d_planner": {"training.rotation_weight": 10.0},
+                         "chained_diffuser": {"training.rotation_weight": 2.0, "training.keypose_noise": [0.02, 20]}}
+    for body, message in {'[method_overrides.act3d_planner]\n"training.keypose_noise" = [0.02, 20]\n': "keypose_noise",
+                          '[method_overrides.openloop_diffusion]\n"training.seed" = 1\n': "learned methods",
+                          'method_overrides = { chained_diffuser = 1 }\n': "table of config overrides"}.items():
+        spec = _write(tmp_path, "bad.toml", BASE.format(out=tmp_path / "bad") + body)
+        with pytest.raises(ValueError, match=message):
+            sweep.load(spec)
 
 
 def test_demos_recorded_with_other_perturbation_settings_are_refused(tmp_path):
