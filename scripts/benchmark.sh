@@ -5,6 +5,7 @@
 #   smoke: tiny everything, a pipeline check; report in runs/benchmark/smoke/report
 #   cpu:   the default; report in results/ (results/README.md is the leaderboard)
 #   paper: the paper's scale; report in results/paper
+#   lead:  the six lead tasks, each method trained with the recipe the curves found to pay; report in results/lead
 set -euo pipefail
 cd "$(dirname "$0")/.."
 PRESET=${1:-smoke}
@@ -13,7 +14,8 @@ case "$PRESET" in
   smoke) REPORT=runs/benchmark/smoke/report; TITLE="Pipeline check (smoke preset)"; LABEL="A pipeline check with tiny models, 1 episode per cell: these numbers are not results.";;
   cpu) REPORT=results; TITLE="ChainedDiffuser benchmark (cpu preset)"; LABEL="";;
   paper) REPORT=results/paper; TITLE="ChainedDiffuser benchmark (paper preset)"; LABEL="";;
-  *) echo "unknown PRESET '$PRESET'; use smoke, cpu or paper" >&2; exit 2;;
+  lead) REPORT=results/lead; TITLE="ChainedDiffuser lead benchmark (six tasks, cpu preset, the learning curves' recipe)"; LABEL="";;
+  *) echo "unknown PRESET '$PRESET'; use smoke, cpu, paper or lead" >&2; exit 2;;
 esac
 SPEC=benchmarks/$PRESET.toml
 OUT=$(.venv/bin/python -c "import tomllib,sys; print(tomllib.load(open('$SPEC','rb'))['out'])")

@@ -158,3 +158,13 @@ def test_demos_recorded_with_other_perturbation_settings_are_refused(tmp_path):
         demos.record("close_door", 1, tmp_path, perturbation=Perturbation(posture_std=0.2), progress=False)
     r = _harness("demos", "record", "--task", "close_door", "--episodes", "1", "--out", str(tmp_path), "--posture-noise", "0.2")
     assert r.returncode == 2 and "another folder" in r.stderr, r.stderr[-2000:]
+
+
+@pytest.mark.parametrize("spec", sorted(p.relative_to(ROOT).as_posix() for p in (ROOT / "benchmarks").rglob("*.toml")))
+def test_every_shipped_spec_loads_and_plans(spec, monkeypatch):
+    """The specs `make benchmark` and `make ablation` run: each loads (its keys, tasks, methods and
+    overrides checked against each method's config) and plans jobs."""
+    monkeypatch.chdir(ROOT)  # ablations name their base relative to the repository
+    loaded = sweep.load(spec)
+    jobs = sweep.plan_ablation(loaded) if isinstance(loaded, sweep.Ablation) else sweep.plan(loaded)
+    assert any(j.kind == "eval" for j in jobs)
