@@ -6,7 +6,8 @@
 
 use tch::{nn, nn::Module, Device, Kind, Tensor};
 
-use crate::config::Config;
+use crate::clip_resnet::{self, ClipResNet50};
+use crate::config::{BackboneKind, Config};
 use crate::laps::Laps;
 use crate::rng::Rng;
 
@@ -236,8 +237,7 @@ impl BasicBlock {
     }
 }
 
-/// The small ResNet trained from scratch: features at strides 2, 4 and 8. This is the
-/// slot a pretrained backbone loads into (`backbone.*` tensors of a safetensors file).
+/// The small ResNet trained from scratch: features at strides 2, 4 and 8.
 #[derive(Debug)]
 pub struct Backbone {
     stem: ConvNorm,
@@ -266,13 +266,59 @@ impl Backbone {
     }
 }
 
-/// Feature pyramid: coarse (stride 8) and fine (stride 2) maps of width F. The fine map is
-/// per pixel, fine_out(lateral_0(s2) + nearest_up(p4)) with 1x1 convolutions, and the ghost
-/// stages read it at a few hundred tokens out of thousands, so it is computed at those
-/// tokens only (`fine_at`): the same numbers as the whole map, at a fraction of its cost.
+/// The image trunk in the `backbone.` slot (a pretrained one loads there, `backbone.*`
+/// tensors of a safetensors file): the small ResNet, or CLIP's ResNet-50 (the paper's).
+#[derive(Debug)]
+pub enum Trunk {
+    Small(Backbone),
+    ClipRn50(ClipResNet50),
+}
+
+impl Trunk {
+    pub fn new(p: nn::Path, cfg: &crate::config::BackboneConfig) -> Trunk {
+        match cfg.kind {
+            BackboneKind::Small => Trunk::Small(Backbone::new(p, cfg.channels)),
+            BackboneKind::ClipRn50 => Trunk::ClipRn50(ClipResNet50::new(p)),
+        }
+    }
+
+    /// Channels of the levels the FPN reads, finest first (strides 2, 4, 8, ...).
+    pub fn channels(cfg: &crate::config::BackboneConfig) -> Vec<i64> {
+        match cfg.kind {
+            BackboneKind::Small => cfg.channels.to_vec(),
+            BackboneKind::ClipRn50 => clip_resnet::CHANNELS.to_vec(),
+        }
+    }
+
+    /// RGB in [0, 1] (N, 3, H, W) -> the trunk's input normalisation.
+    pub fn normalise(&self, rgb: Tensor) -> Tensor {
+        match self {
+            Trunk::Small(_) => (rgb - 0.5) / 0.25,
+            Trunk::ClipRn50(_) => {
+                let stats = |v: [f64; 3]| Tensor::from_slice(&v.map(|x| x as f32)).view([1, 3, 1, 1]).to_device(rgb.device());
+                (&rgb - stats(clip_resnet::PIXEL_MEAN)) / stats(clip_resnet::PIXEL_STD)
+            }
+        }
+    }
+
+    /// Features at strides 2, 4, 8, ... (finest first) of normalised images (N, 3, H, W).
+    pub fn forward(&self, x: &Tensor) -> Vec<Tensor> {
+        match self {
+            Trunk::Small(b) => b.forward(x).into(),
+            Trunk::ClipRn50(c) => c.forward(x),
+        }
+    }
+}
+
+/// Feature pyramid over the trunk's levels (strides 2, 4, 8, ..., finest first): a 1x1
+/// lateral convolution per level and the top-down sum from the coarsest level down to
+/// stride 4; the coarse map is the output convolution at stride 8 (or 4), and the fine map
+/// (stride 2) is fine_out(lateral_0(s2) + nearest_up(p4)) with 1x1 convolutions. The ghost
+/// stages read the fine map at a few hundred tokens out of thousands, so it is computed at
+/// those tokens only (`fine_at`): the same numbers as the whole map, at a fraction of its cost.
 #[derive(Debug)]
 struct Fpn {
-    lateral: [nn::Conv2D; 3],
+    lateral: Vec<nn::Conv2D>,
     coarse_out: nn::Conv2D,
     fine_out: nn::Conv2D,
 }
@@ -284,9 +330,10 @@ fn pointwise(conv: &nn::Conv2D, x: &Tensor) -> Tensor {
 }
 
 impl Fpn {
-    fn new(p: nn::Path, channels: [i64; 3], dim: i64) -> Fpn {
+    fn new(p: nn::Path, channels: &[i64], dim: i64) -> Fpn {
+        assert!(channels.len() >= 3, "an FPN reads strides 2, 4 and 8 at least");
         let one = |q: nn::Path, cin: i64| nn::conv2d(q, cin, dim, 1, Default::default());
-        let lateral = [0, 1, 2].map(|i| one(&p / "lateral" / i, channels[i]));
+        let lateral = channels.iter().enumerate().map(|(i, &c)| one(&p / "lateral" / i, c)).collect();
         let three = nn::ConvConfig { padding: 1, ..Default::default() };
         Fpn { lateral, coarse_out: nn::conv2d(&p / "coarse_out", dim, dim, 3, three), fine_out: one(&p / "fine_out", dim) }
     }
@@ -294,12 +341,21 @@ impl Fpn {
     /// The coarse map (N, F, h/s, w/s) at `coarse_stride` s (the output convolution on the
     /// stride-8 or the stride-4 level) and p4 (N, F, h/4, w/4), the stride-4 level that the
     /// fine tokens upsample.
-    fn forward(&self, f: &[Tensor; 3], coarse_stride: i64) -> (Tensor, Tensor) {
-        let p8 = self.lateral[2].forward(&f[2]);
-        let s = f[1].size();
-        let p4 = self.lateral[1].forward(&f[1]) + p8.upsample_nearest2d([s[2], s[3]], None, None);
-        let coarse = self.coarse_out.forward(if coarse_stride == 4 { &p4 } else { &p8 });
-        (coarse, p4)
+    fn forward(&self, f: &[Tensor], coarse_stride: i64) -> (Tensor, Tensor) {
+        // top-down: p_k = lateral_k(f_k) + nearest_up(p_k+1), from the coarsest level to stride 4
+        let top = f.len() - 1;
+        let mut p = self.lateral[top].forward(&f[top]);
+        let mut p8 = (top == 2).then(|| p.shallow_clone());
+        for level in (1..top).rev() {
+            let s = f[level].size();
+            p = self.lateral[level].forward(&f[level]) + p.upsample_nearest2d([s[2], s[3]], None, None);
+            if level == 2 {
+                p8 = Some(p.shallow_clone());
+            }
+        }
+        let p8 = p8.expect("the levels include stride 8");
+        let coarse = self.coarse_out.forward(if coarse_stride == 4 { &p } else { &p8 });
+        (coarse, p)
     }
 
     /// Fine features (B, k, F) from the stride-2 backbone features (B, k, c2) of k tokens
@@ -614,7 +670,7 @@ pub fn canonical_quaternion(raw: &Tensor) -> Tensor {
 #[derive(Debug)]
 pub struct Act3d {
     pub rotary: Rotary3d,
-    backbone: Backbone,
+    backbone: Trunk,
     fpn: Fpn,
     proprio1: nn::Linear,
     proprio2: nn::Linear,
@@ -634,8 +690,8 @@ impl Act3d {
         let f = cfg.embedding_dim;
         Act3d {
             rotary: Rotary3d { dim: f, position_scale: cfg.rotary_position_scale },
-            backbone: Backbone::new(root / "backbone", cfg.backbone.channels),
-            fpn: Fpn::new(root / "fpn", cfg.backbone.channels, f),
+            backbone: Trunk::new(root / "backbone", &cfg.backbone),
+            fpn: Fpn::new(root / "fpn", &Trunk::channels(&cfg.backbone), f),
             proprio1: nn::linear(root / "proprio" / "0", 8, f, Default::default()),
             proprio2: nn::linear(root / "proprio" / "1", f, f, Default::default()),
             instruction: nn::linear(root / "instruction", cfg.instruction_dim, f, Default::default()),
@@ -672,7 +728,7 @@ impl Act3d {
         // libtorch 2.13's oneDNN crashes in the backward pass of a stride-2 1x1 convolution
         // in channels-last (segfault, reproduced in plain PyTorch).
         let images = images.view([b * c, h, w, 3]).permute([0, 3, 1, 2]).contiguous().to_kind(Kind::Float) / 255.0;
-        let images = (images - 0.5) / 0.25;
+        let images = self.backbone.normalise(images);
         laps.lap("image normalisation");
         let features = self.backbone.forward(&images);
         laps.lap("backbone forward");
@@ -847,7 +903,7 @@ mod tests {
         tch::manual_seed(4);
         let vs = nn::VarStore::new(Device::Cpu);
         let (channels, f, cams, b) = ([8, 16, 16], 24, 3, 2);
-        let fpn = Fpn::new(vs.root() / "fpn", channels, f);
+        let fpn = Fpn::new(vs.root() / "fpn", &channels, f);
         let (h2, w2) = (16, 12); // a fine map of 16 x 12 per camera (images of 32 x 24)
         let feats = [rand(&[b * cams, 8, h2, w2]), rand(&[b * cams, 16, h2 / 2, w2 / 2]), rand(&[b * cams, 16, h2 / 4, w2 / 4])];
         let (_, p4) = fpn.forward(&feats, 8);

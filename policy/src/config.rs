@@ -28,11 +28,27 @@ pub mod limits {
 #[error("policy config: {0}")]
 pub struct ConfigError(pub String);
 
+/// Which image trunk fills the `backbone.` slot.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum BackboneKind {
+    /// A small ResNet (`channels`), trained from scratch unless `weights` are given.
+    #[default]
+    Small,
+    /// CLIP's modified ResNet-50 visual trunk (crate::clip_resnet), the paper's encoder:
+    /// pretrained weights converted by scripts/convert_clip_weights.py go in `weights`;
+    /// the FPN reads its stem and layers 1-4 (strides 2-32).
+    ClipRn50,
+}
+
 /// The 2D backbone + FPN (MODEL.md, "Scene encoder" 1).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct BackboneConfig {
-    /// Channels of the small ResNet at strides 2, 4 and 8 (trained from scratch).
+    /// The trunk (checkpoints written before it existed are `small`).
+    #[serde(default)]
+    pub kind: BackboneKind,
+    /// Channels of the small ResNet at strides 2, 4 and 8 (`kind` = small only).
     pub channels: [i64; 3],
     /// A safetensors file whose tensors load into the `backbone.` slot (same names and
     /// shapes as the module tree); `None` = train from scratch.
@@ -280,7 +296,7 @@ impl Config {
                 coarse_stride: 8,
                 instruction_tokens: 32,
                 instruction_dim: 384,
-                backbone: BackboneConfig { channels: [8, 16, 16], weights: None, frozen: false },
+                backbone: BackboneConfig { kind: BackboneKind::Small, channels: [8, 16, 16], weights: None, frozen: false },
                 ghost: GhostConfig {
                     train_points: [64, 32, 32],
                     inference_points: [256, 128, 128],
@@ -318,7 +334,7 @@ impl Config {
                 coarse_stride: 8,
                 instruction_tokens: 32,
                 instruction_dim: 384,
-                backbone: BackboneConfig { channels: [16, 32, 64], weights: None, frozen: false },
+                backbone: BackboneConfig { kind: BackboneKind::Small, channels: [16, 32, 64], weights: None, frozen: false },
                 ghost: GhostConfig {
                     train_points: [400, 300, 300],
                     inference_points: [4000, 2000, 2000],
@@ -358,7 +374,9 @@ impl Config {
                 coarse_stride: 8,
                 instruction_tokens: 32,
                 instruction_dim: 384,
-                backbone: BackboneConfig { channels: [32, 64, 128], weights: None, frozen: false },
+                // the paper's encoder: CLIP's ResNet-50, frozen; training needs its converted
+                // weights (backbone.weights; scripts/convert_clip_weights.py)
+                backbone: BackboneConfig { kind: BackboneKind::ClipRn50, channels: [32, 64, 128], weights: None, frozen: true },
                 ghost: GhostConfig {
                     train_points: [400, 300, 300],
                     inference_points: [10000, 5000, 5000],
@@ -482,6 +500,9 @@ impl Config {
         }
         if self.image_size < 16 || self.image_size % 8 != 0 {
             return err(format!("image_size: must be a multiple of 8 and at least 16 (the backbone's deepest stride is 8), got {}", self.image_size));
+        }
+        if self.backbone.kind == BackboneKind::ClipRn50 && self.image_size % 32 != 0 {
+            return err(format!("image_size: CLIP's ResNet-50 (backbone.kind = clip_rn50) halves the image five times: a multiple of 32, got {}", self.image_size));
         }
         if ![4, 8].contains(&self.coarse_stride) {
             return err(format!("coarse_stride: 4 (the FPN's stride-4 level) or 8 (its stride-8 level), got {}", self.coarse_stride));

@@ -11,6 +11,7 @@
 pub mod act3d;
 pub mod augment;
 pub mod checkpoint;
+pub mod clip_resnet;
 pub mod config;
 pub mod dataset;
 pub mod denoiser;

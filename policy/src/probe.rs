@@ -1,7 +1,44 @@
 //! A tiny real forward pass through tch, for `harness doctor`: proves libtorch is linked,
-//! the attention kernel runs, and results are reproducible from a seed.
+//! the attention kernel runs, and results are reproducible from a seed. And the image
+//! trunk alone, for checking a converted pretrained backbone against its source.
+
+use std::path::Path;
 
 use tch::{nn, nn::Module, Device, Kind, Tensor};
+
+use crate::act3d::Trunk;
+use crate::config::Config;
+use crate::error::PolicyError;
+
+/// The features at strides 2, 4, 8, ... (finest first) that `cfg`'s image trunk computes
+/// for RGB images (N, H, W, 3) uint8, through the encoder's own normalisation, with the
+/// backbone slot's weights from `weights` (a safetensors file, as `backbone.weights`
+/// loads) or, without, the seeded initialisation (`seed`).
+pub fn backbone_features(cfg: &Config, weights: Option<&Path>, images: &Tensor, seed: i64) -> Result<Vec<Tensor>, PolicyError> {
+    let s = images.size();
+    if s.len() != 4 || s[3] != 3 || images.kind() != Kind::Uint8 {
+        return Err(PolicyError::Input(format!("images: expected (N, H, W, 3) uint8, got {:?} {:?}", s, images.kind())));
+    }
+    tch::manual_seed(seed);
+    let vs = nn::VarStore::new(Device::Cpu);
+    let trunk = Trunk::new(vs.root() / "backbone", &cfg.backbone);
+    if let Some(path) = weights {
+        crate::train::load_backbone(&vs, path)?;
+    }
+    let rgb = images.permute([0, 3, 1, 2]).contiguous().to_kind(Kind::Float) / 255.0;
+    Ok(tch::no_grad(|| trunk.forward(&trunk.normalise(rgb))))
+}
+
+/// Names and shapes of the variables in the backbone slot of `cfg` (without the
+/// `backbone.` prefix): the layout a converted weights file must have.
+pub fn backbone_layout(cfg: &Config) -> Vec<(String, Vec<i64>)> {
+    let vs = nn::VarStore::new(Device::Cpu);
+    let _trunk = Trunk::new(vs.root() / "backbone", &cfg.backbone);
+    let mut out: Vec<(String, Vec<i64>)> =
+        vs.variables().into_iter().map(|(n, t)| (n.strip_prefix("backbone.").unwrap_or(&n).to_string(), t.size())).collect();
+    out.sort();
+    out
+}
 
 /// What the forward pass produced.
 #[derive(Debug, Clone, PartialEq)]

@@ -190,6 +190,51 @@ fn forward_check<'py>(py: Python<'py>, seed: i64) -> PyResult<Bound<'py, PyDict>
     Ok(d)
 }
 
+/// The image trunk's features (strides 2, 4, 8, ..., finest first; float32 (N, C, h, w)
+/// each) for RGB images (N, H, W, 3) uint8, with the backbone weights of a safetensors file
+/// or the seeded initialisation: for checking a converted backbone against its source.
+#[pyfunction]
+#[pyo3(signature = (config, images, weights = None, seed = 0))]
+fn backbone_features<'py>(
+    py: Python<'py>,
+    config: &Bound<'py, PyAny>,
+    images: &Bound<'py, PyAny>,
+    weights: Option<std::path::PathBuf>,
+    seed: i64,
+) -> PyResult<Vec<Bound<'py, PyArrayDyn<f32>>>> {
+    let cfg = config_arg(config)?;
+    let img = images.extract::<PyReadonlyArrayDyn<'_, u8>>().map_err(|_| dtype_error(images, "images", "uint8 RGB of shape (N, H, W, 3)"))?;
+    let shape: Vec<i64> = img.shape().iter().map(|&d| d as i64).collect();
+    if shape.len() != 4 || shape[3] != 3 {
+        return Err(shape_error("images", "(N, H, W, 3)", img.shape()));
+    }
+    let pixels = img.as_slice().map_err(|_| PyValueError::new_err("images: must be C-contiguous"))?.to_vec();
+    // tensors stay inside the detached closure (a tch Tensor is not Sync)
+    let feats = py
+        .detach(|| -> Result<Vec<(Vec<usize>, Vec<f32>)>, crate::error::PolicyError> {
+            let t = tch::Tensor::from_slice(&pixels).view(shape.as_slice());
+            crate::probe::backbone_features(&cfg, weights.as_deref(), &t, seed)?
+                .iter()
+                .map(|f| {
+                    let dims = f.size().iter().map(|&d| d as usize).collect();
+                    Ok((dims, Vec::<f32>::try_from(f.flatten(0, -1))?))
+                })
+                .collect()
+        })
+        .map_err(policy_error)?;
+    feats
+        .into_iter()
+        .map(|(dims, v)| Ok(ArrayD::from_shape_vec(IxDyn(&dims), v).expect("feature shape").into_pyarray(py)))
+        .collect()
+}
+
+/// Names (without the `backbone.` prefix) and shapes of the backbone slot's variables for a
+/// config: the layout scripts/convert_clip_weights.py writes.
+#[pyfunction]
+fn backbone_layout(config: &Bound<'_, PyAny>) -> PyResult<Vec<(String, Vec<i64>)>> {
+    Ok(crate::probe::backbone_layout(&config_arg(config)?))
+}
+
 /// Training samples of every episode file in a folder, read by the Rust dataset reader.
 /// Each sample is a dict of numpy arrays (see policy/src/dataset.rs `Sample`).
 #[pyfunction]
@@ -629,6 +674,8 @@ fn chained_policy(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(pose_from_matrix, m)?)?;
     m.add_function(wrap_pyfunction!(unproject_depth, m)?)?;
     m.add_function(wrap_pyfunction!(forward_check, m)?)?;
+    m.add_function(wrap_pyfunction!(backbone_features, m)?)?;
+    m.add_function(wrap_pyfunction!(backbone_layout, m)?)?;
     m.add_function(wrap_pyfunction!(read_dataset, m)?)?;
     m.add("TrainingDiverged", m.py().get_type::<TrainingDiverged>())?;
     m.add_function(wrap_pyfunction!(default_config, m)?)?;

@@ -219,6 +219,7 @@ fn init_from_keypose_checkpoint(policy: &mut Policy, dir: &Path, cfg: &Config, i
         && a.coarse_stride == b.coarse_stride
         && a.instruction_tokens == b.instruction_tokens
         && a.instruction_dim == b.instruction_dim
+        && a.backbone.kind == b.backbone.kind
         && a.backbone.channels == b.backbone.channels;
     if !same {
         return Err(PolicyError::Checkpoint(format!(
@@ -767,6 +768,14 @@ pub fn train(
     if cfg.training.denoiser_only && options.init_from.is_none() && !resuming {
         return Err(PolicyError::Input(
             "training.denoiser_only: trains the denoiser under a frozen, trained encoder and keypose head; start from a keypose checkpoint of these demos (--init-from)".into(),
+        ));
+    }
+    if cfg.backbone.frozen && cfg.backbone.weights.is_none() && options.init_from.is_none() && !resuming {
+        return Err(PolicyError::Input(
+            "backbone.frozen: a frozen backbone keeps the weights it starts with, and without backbone.weights they are random; pass \
+             pretrained ones (--backbone-weights FILE: CLIP's ResNet-50 converted by scripts/convert_clip_weights.py for \
+             backbone.kind = clip_rn50), or train the trunk (--set backbone.frozen=false)"
+                .into(),
         ));
     }
     let (set, info) = TrainSet::load(cfg, folders)?;
