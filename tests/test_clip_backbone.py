@@ -170,3 +170,12 @@ def test_clip_trunk_needs_images_a_multiple_of_32():
     cfg["image_size"] = 144
     with pytest.raises(ValueError, match="multiple of 32"):
         cp.validate_config(cfg)
+
+
+def test_a_frozen_backbone_without_weights_refuses_to_train(tmp_path):
+    """The paper preset freezes its CLIP trunk: without the converted weights it would train on
+    random features, so training says what to pass instead (before reading any demo)."""
+    cfg = cp.default_config("paper", "act3d_planner")
+    assert cfg["backbone"]["kind"] == "clip_rn50" and cfg["backbone"]["frozen"]
+    with pytest.raises(ValueError, match="backbone-weights"):
+        cp.train(cfg, [str(tmp_path / "no_demos")], str(tmp_path / "ckpt"))

@@ -651,6 +651,15 @@ mod tests {
     }
 
     #[test]
+    fn a_config_written_before_backbone_kinds_existed_reads_the_small_trunk() {
+        let c = Config::preset("cpu", "act3d_planner").unwrap();
+        let mut value: serde_json::Value = serde_json::from_str(&c.to_json()).unwrap();
+        value["backbone"].as_object_mut().unwrap().remove("kind");
+        assert_eq!(Config::from_json(&value.to_string()).unwrap().backbone.kind, BackboneKind::Small);
+        assert_eq!(Config::preset("paper", "act3d_planner").unwrap().backbone.kind, BackboneKind::ClipRn50);
+    }
+
+    #[test]
     fn a_config_written_before_coarse_stride_existed_reads_stride_8() {
         let mut c = Config::preset("cpu", "act3d_planner").unwrap();
         c.coarse_stride = 4;
