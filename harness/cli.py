@@ -15,6 +15,11 @@ def _add_sampling_steps(p: argparse.ArgumentParser) -> None:
                    help="sample segments with N deterministic DDIM steps instead of DDPM's K (same weights)")
 
 
+def _add_blend_ends(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--blend-ends", action="store_true",
+                   help="bend sampled segments to their held ends instead of jumping onto them (diffuser.blend_ends; same weights)")
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="harness", description="ChainedDiffuser benchmark harness")
     sub = parser.add_subparsers(dest="command", required=True)
@@ -91,6 +96,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--demos", nargs="+", required=True)
     p.add_argument("--ghost-points", type=int, nargs=3, default=None, metavar=("S1", "S2", "S3"))
     _add_sampling_steps(p)
+    _add_blend_ends(p)
     p.add_argument("--out", default=None, help="write the per-sample errors here (JSON)")
     _add_json(p)
     p = sub.add_parser("plot-training", help="loss curves of a checkpoint as a PNG")
@@ -114,6 +120,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="demo folders the trace compares with (default: demos/TASK when it exists)")
     p.add_argument("--workers", type=int, default=1)
     p.add_argument("--macro-budget", type=int, default=None, help="macro steps per episode (default: the task's budget)")
+    _add_blend_ends(p)
     _add_json(p)
     p = sub.add_parser("sweep", help="a resumable grid of demo, training and evaluation jobs (TOML spec)")
     p.add_argument("spec")

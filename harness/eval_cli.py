@@ -25,16 +25,23 @@ def episode_keys(task: str, episodes: int, seed_start: int | None) -> list[Episo
     return [EpisodeKey(task, i % len(cls.VARIATIONS), i, start + i) for i in range(episodes)]
 
 
-def make_policy(method: str, checkpoint: str | None, ghost_points=None):
+def make_policy(method: str, checkpoint: str | None, ghost_points=None, blend_ends: bool = False):
+    """The policy `harness eval` runs. With `blend_ends` (diffuser.blend_ends on the same
+    weights) its rows carry the label "METHOD diffuser.blend_ends=true", as an ablation arm's,
+    so they pair with the plain method's on the same episodes and never mix with them."""
     if method in ("expert", "expert_keyposes"):
-        if checkpoint:
-            raise ValueError(f"--method {method} takes no --checkpoint (it is the scripted expert)")
+        if checkpoint or blend_ends:
+            raise ValueError(f"--method {method} takes no --checkpoint or --blend-ends (it is the scripted expert)")
         return ExpertPolicy(keyposes_only=method == "expert_keyposes")
     if not checkpoint:
         raise ValueError(f"--method {method} needs --checkpoint DIR (train one with harness train)")
-    p = RustPolicy(checkpoint, ghost_points)
+    p = RustPolicy(checkpoint, ghost_points, blend_ends)
     if p.method != method:
         raise ValueError(f"{checkpoint}: is a {p.method} checkpoint, not {method}")
+    if blend_ends:
+        from harness.sweep import arm_label
+
+        p.method = arm_label(method, "diffuser.blend_ends", True)
     return p
 
 
@@ -173,8 +180,8 @@ def run_keys(task: str, policy, checkpoint: str | None, keys: list[EpisodeKey], 
 
 
 def _shard(args):
-    task, method, checkpoint, keys, *rest = args
-    run_keys(task, make_policy(method, checkpoint), checkpoint, keys, *rest)
+    task, method, checkpoint, blend_ends, keys, *rest = args
+    run_keys(task, make_policy(method, checkpoint, blend_ends=blend_ends), checkpoint, keys, *rest)
     return len(keys)
 
 
@@ -205,15 +212,16 @@ def main(args) -> int:
         print(f"error: unknown task {args.task!r}; the suite has {', '.join(sorted(registry.TASKS))}", file=sys.stderr)
         return 2
     try:
-        policy = make_policy(args.method, args.checkpoint)
+        policy = make_policy(args.method, args.checkpoint, blend_ends=args.blend_ends)
     except (ValueError, OSError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     ckpt_hash = policy.checkpoint_hash
+    label = policy.method  # the method, or "METHOD diffuser.blend_ends=true"
     camera = "perturbed" if args.camera_perturb else "default"
     keys = episode_keys(args.task, args.episodes, args.seed_start)
-    todo = pending_keys(args.results, args.task, args.method, ckpt_hash, camera, keys)
-    bar = tqdm(total=len(keys), initial=len(keys) - len(todo), desc=f"eval {args.task} {args.method} ({camera})",
+    todo = pending_keys(args.results, args.task, label, ckpt_hash, camera, keys)
+    bar = tqdm(total=len(keys), initial=len(keys) - len(todo), desc=f"eval {args.task} {label} ({camera})",
                unit="episode", disable=args.json, file=sys.stderr)
     if todo:
         if args.workers <= 1:
@@ -221,18 +229,18 @@ def main(args) -> int:
                      progress=lambda row: bar.update(1), macro_budget=args.macro_budget, trace=args.trace, trace_demos=args.trace_demos)
         else:
             shards = [todo[i::args.workers] for i in range(args.workers)]
-            jobs = [(args.task, args.method, args.checkpoint, s, args.camera_perturb, args.results, args.record, None,
+            jobs = [(args.task, args.method, args.checkpoint, args.blend_ends, s, args.camera_perturb, args.results, args.record, None,
                      args.macro_budget, args.trace, args.trace_demos) for s in shards if s]
             with mp.get_context("spawn").Pool(len(jobs)) as pool:
                 for n in pool.imap_unordered(_shard, jobs):
                     bar.update(n)
     bar.close()
-    s = summarize(args.results, args.task, args.method, ckpt_hash, camera, keys)
+    s = summarize(args.results, args.task, label, ckpt_hash, camera, keys)
     if args.json:
         print(json.dumps(s))
     else:
         lo, hi = s["wilson_95"]
         fails = ", ".join(f"{k} x{v}" for k, v in s["failures"].items()) or "-"
-        print(f"{args.task} {args.method} ({camera}): {s['successes']}/{s['episodes']} = {100 * (s['success_rate'] or 0):.0f}% "
+        print(f"{args.task} {label} ({camera}): {s['successes']}/{s['episodes']} = {100 * (s['success_rate'] or 0):.0f}% "
               f"[{lo:.2f}, {hi:.2f}]; failures: {fails}; {s['seconds_per_episode']} s/episode; rows in {args.results}")
     return 0

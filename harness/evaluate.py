@@ -127,7 +127,7 @@ class ExpertPolicy:
 class RustPolicy:
     """A checkpoint of the Rust policy crate (chained_policy.Policy)."""
 
-    def __init__(self, checkpoint: str, ghost_points=None):
+    def __init__(self, checkpoint: str, ghost_points=None, blend_ends: bool = False):
         import chained_policy as cp
 
         from harness.text import TextEncoder
@@ -136,6 +136,8 @@ class RustPolicy:
         self.policy = cp.Policy.load(checkpoint)
         if ghost_points:
             self.policy.ghost_points = list(ghost_points)
+        if blend_ends:
+            self.policy.blend_ends = True  # refused, with the reason, for a checkpoint without a denoiser
         meta = self.policy.meta
         self.method = meta["config"]["method"]
         self.checkpoint_hash = meta["weights_crc32"]
@@ -157,6 +159,8 @@ class RustPolicy:
         if getattr(self, "_twin", None) is None:
             self._twin = cp.Policy.load(self.checkpoint)
             self._twin.ghost_points = self.policy.ghost_points
+            if self.policy.blend_ends:
+                self._twin.blend_ends = True
         obs = self.inputs(sample, sample["proprio"], sample["instruction_tokens"], sample["instruction_mask"])
         return np.asarray(self._twin.act(obs)["keypose"])
 

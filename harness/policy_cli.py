@@ -184,13 +184,15 @@ def train(args) -> int:
     return 0
 
 
-def open_loop_summary(checkpoint: str, demos: list[str], ghost_points=None, sampling_steps=None) -> tuple[dict, dict]:
+def open_loop_summary(checkpoint: str, demos: list[str], ghost_points=None, sampling_steps=None,
+                      blend_ends: bool = False) -> tuple[dict, dict]:
     """Keypose (and segment) error summary of a checkpoint on demo samples, and the raw
     per-sample errors, from one prediction pass (segments by DDIM in `sampling_steps` steps
-    when given)."""
+    when given; bent to their held ends with `blend_ends`)."""
     import chained_policy as cp
 
-    raw = cp.open_loop_errors(checkpoint, demos, ghost_points=ghost_points, sampling_steps=sampling_steps)
+    raw = cp.open_loop_errors(checkpoint, demos, ghost_points=ghost_points, sampling_steps=sampling_steps,
+                              blend_ends=blend_ends)
     recorded = [e for e in raw["keypose"] if e["view"] is None]
     views = [e for e in raw["keypose"] if e["view"] is not None]
     s = error_summary(recorded)
@@ -231,7 +233,8 @@ def describe_open_loop(s: dict) -> str:
 def eval_keyposes(args) -> int:
     """Open-loop errors on demo samples: keyposes, and segments for methods that have them."""
     try:
-        s, raw = open_loop_summary(args.checkpoint, args.demos, ghost_points=args.ghost_points, sampling_steps=args.sampling_steps)
+        s, raw = open_loop_summary(args.checkpoint, args.demos, ghost_points=args.ghost_points, sampling_steps=args.sampling_steps,
+                                   blend_ends=args.blend_ends)
     except (ValueError, OSError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

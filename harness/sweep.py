@@ -228,7 +228,8 @@ def plan(spec: Spec) -> list[Job]:
     return jobs
 
 
-INFERENCE_FACTORS = ("ghost.inference_points",)  # settable on a trained checkpoint
+# settings of a trained checkpoint, by the make_policy argument that sets them
+INFERENCE_FACTORS = {"ghost.inference_points": "ghost_points", "diffuser.blend_ends": "blend_ends"}
 
 
 def arm_label(method: str, factor: str, value) -> str:
@@ -267,6 +268,8 @@ class Ablation:
             raise ValueError(f"{path}: default {ab.default!r} is not among the values {ab.values}")
         if ab.camera not in CAMERAS:
             raise ValueError(f"{path}: unknown camera setting {ab.camera!r}; use {', '.join(CAMERAS)}")
+        if ab.factor == "diffuser.blend_ends" and (ab.method == "act3d_planner" or not all(isinstance(v, bool) for v in ab.values)):
+            raise ValueError(f"{path}: diffuser.blend_ends takes true / false, for a method with a denoiser (not act3d_planner)")
         if ab.factor not in INFERENCE_FACTORS:
             import chained_policy as cp
 
@@ -300,9 +303,9 @@ def plan_ablation(ab: Ablation) -> list[Job]:
     seed = ab.train_seed
     for task in ab.tasks:
         for value, arm in zip(ab.values, ab.arms()):
-            ghost_points, ckpt, after = None, checkpoint_dir(base.out, task, ab.method, seed), train_job_name(task, ab.method, seed)
+            inference, ckpt, after = {}, checkpoint_dir(base.out, task, ab.method, seed), train_job_name(task, ab.method, seed)
             if ab.factor in INFERENCE_FACTORS:
-                ghost_points = value
+                inference = {INFERENCE_FACTORS[ab.factor]: value}
             elif value != ab.default:
                 tag = json.dumps(value, separators=(",", ":"))
                 ckpt = str(Path(ab.out) / "checkpoints" / task / ab.method / f"{ab.factor}={tag}" / f"seed{seed}")
@@ -320,7 +323,7 @@ def plan_ablation(ab: Ablation) -> list[Job]:
                             {"task": task, "method": ab.method, "checkpoint": ckpt, "episodes": ab.episodes,
                              "camera_perturb": ab.camera == "perturbed", "results": str(Path(ab.out) / "results.sqlite"),
                              "seed_start": base.seed_start, "macro_budget": base.macro_budget,
-                             "arm": arm, "ghost_points": ghost_points}, [after]))
+                             "arm": arm, "inference": inference}, [after]))
     return jobs
 
 
@@ -495,7 +498,7 @@ def run_job(job: Job) -> dict:
     elif job.kind == "eval":
         from harness import eval_cli
 
-        policy = eval_cli.make_policy(a["method"], a["checkpoint"], a.get("ghost_points"))
+        policy = eval_cli.make_policy(a["method"], a["checkpoint"], **a.get("inference", {}))
         if a.get("arm"):
             policy.method = a["arm"]  # an ablation arm: its own label in the results store
         camera = "perturbed" if a["camera_perturb"] else "default"

@@ -115,6 +115,16 @@ pub struct DiffuserConfig {
     /// for `ddpm`, which takes all K.
     #[serde(default)]
     pub sampling_steps: Option<i64>,
+    /// After sampling, bend each segment to its known ends instead of jumping onto them:
+    /// its held first and last waypoints are replaced by their interior neighbours', and the
+    /// segment is retargeted (augment::retarget_segments) to start at the current pose and,
+    /// with a keypose head, end at the keypose, the offsets spread evenly over its S - 1
+    /// steps. A denoiser whose interior does not meet an end that inpainting writes in (a
+    /// live start or a keypose off what it trained on) then moves there gradually, not in
+    /// one waypoint. An inference setting (`Policy.blend_ends`); checkpoints written before
+    /// it existed load as false (the sampled segment as it is).
+    #[serde(default)]
+    pub blend_ends: bool,
 }
 
 /// The sampler of a trained denoiser (`DiffuserConfig::sampler`).
@@ -150,6 +160,7 @@ impl DiffuserConfig {
             gripper_weight: 0.1,
             sampler: Sampler::Ddpm,
             sampling_steps: None,
+            blend_ends: false,
         }
     }
 }

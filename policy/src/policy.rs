@@ -289,6 +289,17 @@ impl Policy {
         Ok(())
     }
 
+    /// Whether sampled segments are bent to their known ends (`diffuser.blend_ends`), an
+    /// inference setting: the same weights either way.
+    pub fn set_blend_ends(&mut self, on: bool) -> Result<(), PolicyError> {
+        let Some(d) = self.diffuser.as_mut() else {
+            return Err(PolicyError::Input(format!("blend_ends: a {} checkpoint has no denoiser", self.meta.config.method)));
+        };
+        d.cfg.blend_ends = on;
+        self.meta.config.diffuser.as_mut().expect("a policy with a denoiser has its config").blend_ends = on;
+        Ok(())
+    }
+
     /// Keyposes of a batch of validated observations.
     pub fn predict(&self, observations: &[&Observation]) -> Result<(Vec<KeyposeAction>, KeyposeTimings), PolicyError> {
         for o in observations {
@@ -322,6 +333,9 @@ impl Policy {
                     let known = d.known_ends(&b.proprio, keypose.as_ref(), &ws);
                     let (x0, grip) = d.sample(&mut rng, &ctx, &ws, cfg.method == "act3d_regression", &known);
                     let mut segs = decode_segments(&x0, &grip, &ws)?;
+                    if d.cfg.blend_ends {
+                        segs = blend_ends(segs, &b.proprio, keypose.as_ref())?;
+                    }
                     timings.denoising_s = t.elapsed().as_secs_f64();
                     if let Some(k) = &keypose {
                         // the last waypoint's gripper comes from the keypose head (MODEL.md)
@@ -477,6 +491,45 @@ fn mean_distance(a: &[[f64; 8]], b: &[[f64; 8]]) -> f64 {
     d / a.len().max(1) as f64
 }
 
+/// Segments bent to start at `current` (B, 8) and, when given, end at `keypose` (B, 8)
+/// (`diffuser.blend_ends`): each segment's first (and, with a keypose, last) waypoint is
+/// first replaced by its neighbour, so the offsets spread are those between the interior and
+/// the ends.
+fn blend_ends(segs: Vec<Vec<[f64; 8]>>, current: &Tensor, keypose: Option<&Tensor>) -> Result<Vec<Vec<[f64; 8]>>, PolicyError> {
+    let (b, s) = (segs.len(), segs.first().map_or(0, |x| x.len()));
+    if s < 4 {
+        return Ok(segs);
+    }
+    let mut flat = Vec::with_capacity(b * s * 8);
+    for seg in &segs {
+        for (i, w) in seg.iter().enumerate() {
+            let from = if i == 0 {
+                &seg[1]
+            } else if i == s - 1 && keypose.is_some() {
+                &seg[s - 2]
+            } else {
+                w
+            };
+            flat.extend(from.iter().map(|&v| v as f32));
+        }
+    }
+    let t = Tensor::from_slice(&flat).view([b as i64, s as i64, 8]);
+    let cpu = |x: &Tensor| x.to_kind(Kind::Float).to_device(Device::Cpu);
+    let bent = crate::augment::retarget_segments(&t, Some(&cpu(current)), keypose.map(cpu).as_ref());
+    let v = Vec::<f32>::try_from(bent.flatten(0, -1))?;
+    Ok((0..b)
+        .map(|i| {
+            (0..s)
+                .map(|j| {
+                    let mut w: [f64; 8] = std::array::from_fn(|c| v[(i * s + j) * 8 + c] as f64);
+                    w[7] = segs[i][j][7]; // the sampled gripper, waypoint for waypoint
+                    w
+                })
+                .collect()
+        })
+        .collect())
+}
+
 fn segment_error(a: &KeyposeAction, s: &Sample, samples: &[Sample], has_keypose_head: bool) -> Option<SegmentError> {
     let seg = a.segment.as_ref()?;
     let last = seg[seg.len() - 1];
@@ -626,6 +679,42 @@ mod tests {
             assert!(a.timings.denoising_s > 0.0);
         }
         assert!(Policy::untrained(Config::preset("smoke", "act3d_planner").unwrap(), ws(), Device::Cpu).unwrap().diffuser.is_none());
+    }
+
+    #[test]
+    fn blended_segments_meet_their_ends_without_a_jump() {
+        let step = |a: &[f64; 8], b: &[f64; 8]| (0..3).map(|c| (a[c] - b[c]).powi(2)).sum::<f64>().sqrt();
+        for method in ["chained_diffuser", "openloop_diffusion"] {
+            let mut cfg = Config::preset("smoke", method).unwrap();
+            cfg.diffuser.as_mut().unwrap().inpaint_endpoints = true;
+            let mut p = Policy::untrained(cfg.clone(), ws(), Device::Cpu).unwrap();
+            let o = synthetic_observation(&cfg);
+            p.reseed(3);
+            let held = p.act(&o).unwrap();
+            p.set_blend_ends(true).unwrap();
+            assert!(p.config().diffuser.as_ref().unwrap().blend_ends);
+            p.reseed(3);
+            let bent = p.act(&o).unwrap();
+            let (h, b) = (held.segment.unwrap(), bent.segment.unwrap());
+            assert_eq!(held.position, bent.position, "{method}: the keypose is not touched");
+            // the same ends: the current pose, and with a keypose head the keypose
+            assert!(step(&b[0], &h[0]) < 1e-5, "{method}: starts at {:?}, not {:?}", b[0], h[0]);
+            let last = if method == "chained_diffuser" { 1e-5 } else { f64::INFINITY };
+            assert!(step(&b[49], &h[49]) < last, "{method}: ends at {:?}", b[49]);
+            // an untrained interior is far from the held start: held, the first step jumps there;
+            // bent, it moves 1/49 of the way plus the interior's own step
+            let offset = step(&h[1], &h[0]);
+            assert!(offset > 0.02, "{method}: the untrained interior sits at the start ({offset} m): no test");
+            assert!(step(&b[1], &b[0]) < step(&h[2], &h[1]) + offset / 49.0 + 1e-4 + if method == "chained_diffuser" { step(&h[49], &h[48]) / 49.0 } else { 0.0 },
+                    "{method}: bent first step {} m against the held jump {offset} m", step(&b[1], &b[0]));
+            for (i, w) in b.iter().enumerate() {
+                let n: f64 = w[3..7].iter().map(|v| v * v).sum();
+                assert!(w.iter().all(|v| v.is_finite()) && (n - 1.0).abs() < 1e-5, "{method} waypoint {i}: {w:?}");
+                assert_eq!(w[7], h[i][7], "{method} waypoint {i}: the sampled gripper");
+            }
+        }
+        let mut keypose_only = Policy::untrained(Config::preset("smoke", "act3d_planner").unwrap(), ws(), Device::Cpu).unwrap();
+        assert!(keypose_only.set_blend_ends(true).unwrap_err().to_string().contains("no denoiser"));
     }
 
     #[test]

@@ -611,6 +611,18 @@ impl PyPolicy {
         self.policy()?.set_sampling_steps(steps).map_err(policy_error)
     }
 
+    /// Whether sampled segments are bent to their known ends (`diffuser.blend_ends`) instead
+    /// of jumping onto them. Settable on a loaded checkpoint.
+    #[getter]
+    fn get_blend_ends(&self) -> PyResult<bool> {
+        Ok(self.policy()?.config().diffuser.as_ref().is_some_and(|d| d.blend_ends))
+    }
+
+    #[setter]
+    fn set_blend_ends(&mut self, on: bool) -> PyResult<()> {
+        self.policy()?.set_blend_ends(on).map_err(policy_error)
+    }
+
     /// Restart the policy's sampling (ghost points, diffusion noise) from `seed`; the
     /// executor calls it at every episode start so an episode's actions do not depend on
     /// the episodes before it.
@@ -640,7 +652,7 @@ fn segment_length(policy: &crate::policy::Policy) -> usize {
 /// max_turn_deg, max_turn_at_ends, demo_max_turn_deg; None
 /// for act3d_planner).
 #[pyfunction]
-#[pyo3(signature = (checkpoint, demos, ghost_points = None, batch_size = 8, sampling_steps = None))]
+#[pyo3(signature = (checkpoint, demos, ghost_points = None, batch_size = 8, sampling_steps = None, blend_ends = false))]
 fn open_loop_errors<'py>(
     py: Python<'py>,
     checkpoint: std::path::PathBuf,
@@ -648,6 +660,7 @@ fn open_loop_errors<'py>(
     ghost_points: Option<Vec<i64>>,
     batch_size: usize,
     sampling_steps: Option<i64>,
+    blend_ends: bool,
 ) -> PyResult<Bound<'py, PyAny>> {
     let mut policy = crate::policy::Policy::load(&checkpoint).map_err(policy_error)?;
     if let Some(p) = points_arg(ghost_points)? {
@@ -655,6 +668,9 @@ fn open_loop_errors<'py>(
     }
     if sampling_steps.is_some() {
         policy.set_sampling_steps(sampling_steps).map_err(policy_error)?;
+    }
+    if blend_ends {
+        policy.set_blend_ends(true).map_err(policy_error)?;
     }
     let (samples, _) = crate::train::load_samples(&demos, segment_length(&policy)).map_err(policy_error)?;
     let (keyposes, segments) = crate::policy::open_loop_errors(&policy, &samples, batch_size).map_err(policy_error)?;
