@@ -199,6 +199,22 @@ def test_cli_train_eval_keyposes_and_bench(demo_dir, tmp_path):
     assert d["segment_max_step_cm_median"] > 0 and d["samples"] == v["samples"]
     r = run("bench", "policy", "--preset", "smoke", "--method", "chained_diffuser", "--sampling-steps", "4", "--repeats", "1", "--json")
     assert r.returncode == 0 and json.loads(r.stdout)["sampling_steps"] == 4, r.stderr[-2000:]
+    # the same weights with their segments bent to the held ends: no jump at an end, rows under their own label
+    r = run("eval-keyposes", "--checkpoint", str(tmp_path / "cd"), "--demos", str(demo_dir), "--blend-ends", "--json")
+    assert r.returncode == 0, r.stderr[-3000:]
+    blended = json.loads(r.stdout)
+    assert blended["segment_max_turn_at_ends_share"] < v["segment_max_turn_at_ends_share"] or v["segment_max_turn_at_ends_share"] == 0
+    assert blended["segment_max_step_cm_median"] <= v["segment_max_step_cm_median"] + 0.5
+    db = tmp_path / "blend.sqlite"
+    r = run("eval", "--task", "close_door", "--method", "chained_diffuser", "--checkpoint", str(tmp_path / "cd"), "--episodes", "1",
+            "--seed-start", "0", "--macro-budget", "1", "--results", str(db), "--blend-ends", "--json")
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert json.loads(r.stdout)["method"] == "chained_diffuser diffuser.blend_ends=true"
+    from harness import results as store
+    assert [row["method"] for row in store.rows(db)] == ["chained_diffuser diffuser.blend_ends=true"]
+    r = run("eval", "--task", "close_door", "--method", "act3d_planner", "--checkpoint", str(out), "--episodes", "1",
+            "--results", str(db), "--blend-ends")
+    assert r.returncode == 2 and "no denoiser" in r.stderr, r.stderr[-2000:]
     for bad in ("1", "1000"):
         r = run("bench", "policy", "--preset", "smoke", "--method", "chained_diffuser", "--sampling-steps", bad, "--repeats", "1")
         assert r.returncode != 0 and "sampling_steps" in r.stderr, r.stderr[-2000:]
