@@ -146,6 +146,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--checkpoint", default=None, help="a trained checkpoint (default: an untrained network of --preset)")
     p.add_argument("--ghost-points", type=int, nargs=3, default=None, metavar=("S1", "S2", "S3"))
     _add_sampling_steps(p)
+    p.add_argument("--set", action="append", metavar="KEY=VALUE",
+                   help="override the untrained network's config, e.g. backbone.kind=small")
     p.add_argument("--repeats", type=int, default=5)
     _add_json(p)
     p = b.add_parser("train", help="training steps/s and the time of each part of a step, on real demo samples")

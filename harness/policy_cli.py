@@ -280,12 +280,20 @@ def bench_policy(args) -> int:
     from harness.provenance import machine
 
     if args.checkpoint:
+        if args.set:
+            raise SystemExit("error: --set changes an untrained network's config; a checkpoint's is its own")
         policy = cp.Policy.load(args.checkpoint)
         preset = policy.meta["config"]["preset"]
         source = args.checkpoint
     else:
         preset = args.preset
         cfg = cp.default_config(preset, args.method)
+        try:
+            for item in args.set or []:
+                apply_override(cfg, item)
+            cp.validate_config(cfg)
+        except ValueError as e:
+            raise SystemExit(f"error: {e}")
         policy = cp.Policy.untrained(cfg, [-0.3, -0.4, 0.0], [0.4, 0.4, 0.7])
         source = "untrained"
     if args.ghost_points:
@@ -310,6 +318,8 @@ def bench_policy(args) -> int:
         "image_size": policy.image_size,
         "ghost_points": policy.ghost_points,
         "sampling_steps": policy.sampling_steps,
+        "backbone": policy.meta["config"]["backbone"]["kind"],
+        "overrides": args.set or [],
         "repeats": args.repeats,
         "torch_threads": torch.get_num_threads(),
         "median_s": {k: round(v, 5) for k, v in median.items()},
