@@ -552,6 +552,12 @@ pub fn sample_box(rng: &mut Rng, batch: i64, n: i64, ws: &Workspace, device: Dev
     Tensor::from_slice(&values).view([batch, n, 3]).to_device(device)
 }
 
+/// Points (..., 3) moved onto the workspace box where they lie outside it.
+pub fn clamp_to_workspace(points: &Tensor, ws: &Workspace) -> Tensor {
+    let bound = |v: [f64; 3]| Tensor::from_slice(&v.map(|x| x as f32)).to_device(points.device());
+    points.maximum(&bound(ws.min)).minimum(&bound(ws.max))
+}
+
 /// n points uniform in the ball of `radius` around each centre (B, 3): (B, n, 3).
 pub fn sample_ball(rng: &mut Rng, centre: &Tensor, n: i64, radius: f64) -> Tensor {
     let b = centre.size()[0];
@@ -838,7 +844,9 @@ impl Act3d {
         let mut query = None;
         for (i, radius) in self.ball_radii.iter().enumerate() {
             let t = std::time::Instant::now();
-            let ghosts = sample_ball(rng, &position, points[i + 1], *radius);
+            // a ball around a point near the box's face reaches outside it: the keypose stays
+            // inside the workspace the demos' keyposes span
+            let ghosts = clamp_to_workspace(&sample_ball(rng, &position, points[i + 1], *radius), ws);
             let (s, q) = self.stage(i + 1, scene, &ghosts, Some(&position));
             position = argmax(&s, &ghosts);
             stage_positions.push(position.shallow_clone());
@@ -983,6 +991,16 @@ mod tests {
             let median = d.flatten(0, -1).median().double_value(&[]);
             assert!((median / r - 0.5f64.powf(1.0 / 3.0)).abs() < 0.02, "median radius {median} for r {r}");
         }
+        // a ball at the box's corner, clamped: inside the box, the inner points untouched
+        let corner = Tensor::from_slice(&[0.5f32, 0.2, 0.0]).view([1, 3]);
+        let b = sample_ball(&mut rng, &corner, 2000, 0.08);
+        let c = clamp_to_workspace(&b, &ws);
+        for a in 0..3 {
+            let x = c.select(-1, a as i64);
+            assert!(x.min().double_value(&[]) >= ws.min[a] - 1e-6 && x.max().double_value(&[]) <= ws.max[a] + 1e-6);
+        }
+        let inside = b.ge_tensor(&c).logical_and(&b.le_tensor(&c)).all_dim(-1, false); // unchanged points
+        assert!(inside.to_kind(Kind::Float).mean(Kind::Float).double_value(&[]) > 0.05);
     }
 
     #[test]
