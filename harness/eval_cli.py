@@ -39,9 +39,7 @@ def make_policy(method: str, checkpoint: str | None, ghost_points=None, blend_en
     if p.method != method:
         raise ValueError(f"{checkpoint}: is a {p.method} checkpoint, not {method}")
     if blend_ends:
-        from harness.sweep import arm_label
-
-        p.method = arm_label(method, "diffuser.blend_ends", True)
+        p.method = store.arm_label(method, "diffuser.blend_ends", True)
     return p
 
 

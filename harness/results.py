@@ -9,6 +9,7 @@ Read with polars: `harness.results.read(path)`.
 from __future__ import annotations
 
 import datetime
+import json
 import sqlite3
 from pathlib import Path
 
@@ -45,6 +46,12 @@ COLUMNS = {
 class DuplicateEpisode(Exception):
     pass
 
+
+
+def arm_label(method: str, factor: str, value) -> str:
+    """The method label of rows of `method` run with one setting changed (an ablation arm, or
+    `harness eval --blend-ends`): "METHOD FACTOR=VALUE", so they pair with the method's own."""
+    return f"{method} {factor}={json.dumps(value, separators=(',', ':'))}"
 
 def connect(path: str | Path) -> sqlite3.Connection:
     path = Path(path)

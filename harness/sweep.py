@@ -62,6 +62,7 @@ import traceback
 from pathlib import Path
 
 from harness.policy_cli import METHODS, PRESETS
+from harness.results import arm_label
 
 ALL_METHODS = METHODS + ("expert",)
 CAMERAS = ("default", "perturbed")
@@ -230,11 +231,6 @@ def plan(spec: Spec) -> list[Job]:
 
 # settings of a trained checkpoint, by the make_policy argument that sets them
 INFERENCE_FACTORS = {"ghost.inference_points": "ghost_points", "diffuser.blend_ends": "blend_ends"}
-
-
-def arm_label(method: str, factor: str, value) -> str:
-    """The results-store method label of one ablation arm."""
-    return f"{method} {factor}={json.dumps(value, separators=(',', ':'))}"
 
 
 @dataclasses.dataclass

@@ -845,7 +845,7 @@ impl Act3d {
         for (i, radius) in self.ball_radii.iter().enumerate() {
             let t = std::time::Instant::now();
             // a ball around a point near the box's face reaches outside it: the keypose stays
-            // inside the workspace the demos' keyposes span
+            // inside the workspace the demos' poses span
             let ghosts = clamp_to_workspace(&sample_ball(rng, &position, points[i + 1], *radius), ws);
             let (s, q) = self.stage(i + 1, scene, &ghosts, Some(&position));
             position = argmax(&s, &ghosts);
