@@ -67,6 +67,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--keyframe-views", type=int, default=0, metavar="N",
                    help="N extra observations per free keyframe (gripper open) of the arm set to a perturbed hand pose, "
                         "labelled with that keyframe's next keypose (keypose samples only; default 0: off)")
+    p.add_argument("--held-views", type=int, default=0, metavar="N",
+                   help="N extra observations per held keyframe (gripper closed) of the arm in another posture, the "
+                        "hand moved by a quarter of --view-noise, labelled like --keyframe-views (default 0: off)")
     p.add_argument("--view-noise", type=float, nargs=3, default=(0.01, 8.0, 0.3), metavar=("M", "DEG", "RAD"),
                    help="the keyframe views' Gaussian noise: hand position (m per axis), hand rotation (degrees), "
                         "IK start posture (rad per joint) (default 0.01 8 0.3)")

@@ -128,7 +128,7 @@ def main(args) -> int:
         try:
             perturbation = Perturbation(posture_std=args.posture_noise, position_std=args.pose_noise[0],
                                         rotation_std_deg=args.pose_noise[1])
-            views = demos.KeyframeViews(args.keyframe_views, *args.view_noise)
+            views = demos.KeyframeViews(args.keyframe_views, *args.view_noise, held_count=args.held_views)
             outcomes = demos.record(args.task, args.episodes, Path(args.out), args.seed_start, args.workers,
                                     args.all_frames, args.resolution, progress=not args.json,
                                     detour=args.detour, detour_sign=args.detour_sign,

@@ -125,15 +125,22 @@ def _camera_messages(obs_arrays: dict, step: int, freq: float, prefix: str = S.C
 
 @dataclasses.dataclass(frozen=True)
 class KeyframeViews:
-    """Extra observations of states off the demonstration, at its free keyframes: at each
-    sample start (frame 0 and every keyframe with a successor) where the gripper is open
-    (nothing held), the arm is set (not driven: no physics step, the scene is untouched) to
-    `count` hand poses displaced by Gaussian noise (`position_std` m per axis,
-    `rotation_std_deg` about a random axis), each reached by the inverse-kinematics solution
-    found from the arm joints plus `posture_std` rad of noise, collision-free against the
-    scene; each is rendered and labelled with that keyframe's own target, the next keypose.
-    So the keypose head sees the hand where closed loop leaves it (results/policy/learning_curves:
-    7-15 degrees and millimetres to centimetres off the demo) and the keypose to go back to.
+    """Extra observations of states off the demonstration, at its sample starts (frame 0 and
+    every keyframe with a successor). Where the gripper is open (nothing held), the arm is set
+    (not driven: no physics step, the scene is untouched) to `count` hand poses displaced by
+    Gaussian noise (`position_std` m per axis, `rotation_std_deg` about a random axis), each
+    reached by the inverse-kinematics solution found from the arm joints plus `posture_std`
+    rad of noise, collision-free against the scene; each is rendered and labelled with that
+    keyframe's own target, the next keypose. So the keypose head sees the hand where closed
+    loop leaves it (results/policy/learning_curves: 7-15 degrees and millimetres to
+    centimetres off the demo) and the keypose to go back to.
+    Where the gripper is closed (something held, e.g. the fridge handle), `held_count` views
+    do the same with the hand moved by only HELD_POSE_SHARE of that noise (a hand moved
+    further would drag what it holds, which a view without physics cannot show) and the
+    same posture noise: the held state in other arm postures, which closed loop also
+    reaches (results/policy/open_fridge: holding the handle 0.3 cm / 2.3 deg and one arm
+    posture away from the demo, the head lost the chain). The shapes the hand touches in
+    the recorded state (what it holds) are allowed to touch it in the view.
     Keypose samples only: the path from there was never executed, so the trajectory
     denoiser does not train on them. The draws are a pure function of the episode seed."""
 
@@ -141,26 +148,40 @@ class KeyframeViews:
     position_std: float = 0.01
     rotation_std_deg: float = 8.0
     posture_std: float = 0.3
-    SETTINGS: ClassVar[tuple[str, ...]] = ("count", "position_std", "rotation_std_deg", "posture_std")
+    held_count: int = 0
+    SETTINGS: ClassVar[tuple[str, ...]] = ("count", "position_std", "rotation_std_deg", "posture_std", "held_count")
+    HELD_POSE_SHARE: ClassVar[float] = 0.25
     MAX_COUNT: ClassVar[int] = 32
     ATTEMPTS: ClassVar[int] = 4  # draws per wanted view (a draw whose pose has no collision-free solution is dropped)
 
     def __post_init__(self):
-        if not (isinstance(self.count, int) and 0 <= self.count <= self.MAX_COUNT):
-            raise ValueError(f"keyframe views: count {self.count!r} must be an integer in 0..{self.MAX_COUNT}")
+        for name in ("count", "held_count"):
+            v = getattr(self, name)
+            if not (isinstance(v, int) and not isinstance(v, bool) and 0 <= v <= self.MAX_COUNT):
+                raise ValueError(f"keyframe views: {name} {v!r} must be an integer in 0..{self.MAX_COUNT}")
         for name, hi in (("position_std", 0.1), ("rotation_std_deg", 45.0), ("posture_std", 1.0)):
             v = getattr(self, name)
             if not (np.isfinite(v) and 0 <= v <= hi):
                 raise ValueError(f"keyframe views: {name}={v} must be in [0, {hi}]")
 
+    @property
+    def active(self) -> bool:
+        return bool(self.count or self.held_count)
+
     def settings(self) -> dict:
         return {name: getattr(self, name) for name in self.SETTINGS}
 
+    @classmethod
+    def recorded(cls, settings: dict | None) -> dict | None:
+        """Settings read from a file, completed with the defaults of settings added since
+        (a folder recorded before `held_count` existed has held_count 0)."""
+        return None if settings is None else {"held_count": 0, **settings}
 
-def render_keyframe_views(env, planner, views: KeyframeViews, rng) -> list[tuple[np.ndarray, np.ndarray, dict]]:
-    """(tcp_pose, qpos, observation) of up to `views.count` perturbed arm states around the
-    current (restored keyframe) state, KeyframeViews' draws from `rng`. Leaves the arm moved:
-    the caller restores the simulator state."""
+
+def render_keyframe_views(env, planner, views: KeyframeViews, rng, held: bool = False) -> list[tuple[np.ndarray, np.ndarray, dict]]:
+    """(tcp_pose, qpos, observation) of up to `views.count` (`held`: `views.held_count`)
+    perturbed arm states around the current (restored keyframe) state, KeyframeViews' draws
+    from `rng`. Leaves the arm moved: the caller restores the simulator state."""
     import torch
     from scipy.spatial.transform import Rotation
 
@@ -171,17 +192,19 @@ def render_keyframe_views(env, planner, views: KeyframeViews, rng) -> list[tuple
     u = env.unwrapped
     tcp0, q0 = control.tcp_pose(env), control.qpos(env)
     arm = len(planner.move_group_joint_indices)
+    count, share = (views.held_count, views.HELD_POSE_SHARE) if held else (views.count, 1.0)
     out = []
-    for _ in range(views.count * views.ATTEMPTS):
-        if len(out) == views.count:
+    for _ in range(count * views.ATTEMPTS):
+        if len(out) == count:
             break
         axis = rng.normal(size=3)
-        turn = Rotation.from_rotvec(axis / np.linalg.norm(axis) * np.deg2rad(rng.normal(0.0, views.rotation_std_deg)))
+        angle = np.deg2rad(rng.normal(0.0, share * views.rotation_std_deg))
+        turn = Rotation.from_rotvec(axis / np.linalg.norm(axis) * angle)
         q = (turn * Rotation.from_quat(tcp0[[4, 5, 6, 3]])).as_quat()
-        goal = np.concatenate([tcp0[:3] + rng.normal(0.0, views.position_std, 3), q[[3, 0, 1, 2]]])
+        goal = np.concatenate([tcp0[:3] + rng.normal(0.0, share * views.position_std, 3), q[[3, 0, 1, 2]]])
         posture = q0.copy()
         posture[:arm] += rng.normal(0.0, views.posture_std, arm)
-        solution = ik_near(planner, u, goal, posture)
+        solution = ik_near(planner, u, goal, posture, allow_touching=q0 if held else None)
         if solution is None:
             continue
         qpos = q0.copy()
@@ -200,7 +223,7 @@ def record_episode(env, task: str, variation: int, seed: int, out_dir: Path, all
                    detour: float = 0.0, detour_sign: int | None = None, perturbation=None,
                    views: KeyframeViews | None = None) -> RecordOutcome:
     """`perturbation`: a tasks.expert.Perturbation whose draws are seeded here by the episode's
-    seed; `views`: KeyframeViews to render at the free keyframes (None: none)."""
+    seed; `views`: KeyframeViews to render at the sample starts (None: none)."""
     from harness.observation import rig_observation
     from tasks.expert import ExpertRunner
 
@@ -223,7 +246,10 @@ def record_episode(env, task: str, variation: int, seed: int, out_dir: Path, all
     freq = float(u.control_freq)
     frames = range(len(states)) if all_frames else sorted({0} | {k.index for k in keyframes})
     starts = [0] + [k.index for k in keyframes[:-1]]  # the sample starts
-    view_starts = {i for i in starts if tr["gripper_target"][i] > 0.5} if views is not None and views.count else set()
+    # the sample starts that get views, each with whether it holds something (gripper closed)
+    view_starts = {} if views is None else {
+        i: held for i in starts for held in [bool(tr["gripper_target"][i] <= 0.5)]
+        if (views.held_count if held else views.count)}
     final = out_dir / episode_name(task, variation, seed)
     partial = final.with_name(final.name + PARTIAL_SUFFIX)
     feats, mask = encoder.encode(u.instruction)
@@ -256,7 +282,8 @@ def record_episode(env, task: str, variation: int, seed: int, out_dir: Path, all
             for topic, msg in _camera_messages(o, i, freq):
                 w.add(topic, msg, S.step_ns(i, freq))
             if i in view_starts:
-                for j, (tcp, qpos, vo) in enumerate(render_keyframe_views(env, runner.planner(), views, view_rng)):
+                rendered = render_keyframe_views(env, runner.planner(), views, view_rng, held=view_starts[i])
+                for j, (tcp, qpos, vo) in enumerate(rendered):
                     ns = S.view_ns(i, j, freq)
                     w.add(S.TOPIC_VIEW_STATE, {"step": i, "view": j, "tcp_pose": tcp.tolist(), "qpos": qpos.tolist(),
                                                "gripper_target": float(tr["gripper_target"][i])}, ns)
@@ -303,7 +330,7 @@ def recorded_settings(path: Path) -> dict:
             key = json.loads(msg.data)
             pert, views = key.get("perturbation"), key.get("keyframe_views")
             return {"perturbation": None if pert is None else {k: pert[k] for k in Perturbation.SETTINGS},
-                    "keyframe_views": views}
+                    "keyframe_views": KeyframeViews.recorded(views)}
     return {"perturbation": None, "keyframe_views": None}
 
 
@@ -317,11 +344,11 @@ def record(task: str, episodes: int, out_dir: Path, seed_start: int | None = Non
     `detour_sign`, or drawn from each seed when None). `perturbation` (tasks.expert.Perturbation,
     its seed ignored: each episode's draws are seeded by the episode's seed) records
     DART-style perturbed demonstrations; None or one with every setting 0: plain demos.
-    `views` (KeyframeViews) adds perturbed observations at the free keyframes. A folder holds
+    `views` (KeyframeViews) adds perturbed observations at the sample starts. A folder holds
     one setting of both: recording other settings into it is refused."""
     if perturbation is not None and not perturbation.active:
         perturbation = None
-    if views is not None and not views.count:
+    if views is not None and not views.active:
         views = None
     wanted = {"perturbation": None if perturbation is None else perturbation.settings(),
               "keyframe_views": None if views is None else views.settings()}

@@ -158,13 +158,29 @@ def _ranked_solutions(planner, root, pose_world, qpos):
     return sorted(solutions, key=score, reverse=True)
 
 
-def ik_near(planner, task, pose_world, posture):
+def ik_near(planner, task, pose_world, posture, allow_touching=None):
     """A joint configuration of the arm (and fingers, as `posture`) reaching the TCP pose
     `pose_world`, found by CLIK from `posture` (so the one nearest that posture, roughly),
-    collision-free against the scene; None when that search finds none within 2 mm."""
+    collision-free against the scene; None when that search finds none within 2 mm.
+    `allow_touching` (a joint configuration): the scene's shapes the robot collides with in
+    that configuration are no obstacles (e.g. the handle a closed gripper holds)."""
     root = _prepare(planner, task)
+    if allow_touching is not None:
+        for name in touched_obstacles(planner, allow_touching):
+            planner.remove_normal_object(name)
     _, solutions = solve_ik(planner, _in_base(root, pose_world), posture, n_starts=1, threshold=2e-3)
     return solutions[0] if solutions else None
+
+
+def touched_obstacles(planner, qpos) -> set[str]:
+    """The names of the planning world's scene obstacles the robot collides with at `qpos`
+    (arm and fingers)."""
+    import numpy as np
+
+    planner.robot.set_qpos(np.asarray(qpos, dtype=np.float64), True)
+    planner.planning_world.set_qpos_all(np.asarray(qpos, dtype=np.float64)[planner.move_group_joint_indices])
+    names = set(planner.planning_world.get_normal_object_names())
+    return {n for c in planner.planning_world.collide_full() for n in (c.object_name1, c.object_name2) if n in names}
 
 
 def _tcp_poses(planner, root, qpos, positions, goal_world):

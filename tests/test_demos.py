@@ -237,7 +237,31 @@ def test_keyframe_views_add_perturbed_keypose_samples_at_the_free_keyframes(tmp_
     assert all(np.isfinite(v) for v in s["last_losses"].values())
 
 
-@pytest.mark.parametrize("settings", [{"count": -1}, {"count": 33}, {"position_std": 0.5}, {"rotation_std_deg": float("nan")}])
+@pytest.mark.render
+def test_held_views_show_the_held_state_in_other_arm_postures(tmp_path):
+    """`--held-views N`: at each sample start with the gripper closed (close_door holds its
+    handle), N extra observations of the arm in another posture with the hand within a few
+    millimetres of the recorded one (what the hand holds may touch it), labelled with the
+    same next keypose; none at the free starts when --keyframe-views is 0."""
+    folder = tmp_path / "held"
+    r = run("demos", "record", "--task", TASK, "--episodes", "1", "--out", str(folder), "--held-views", "2", "--json")
+    assert r.returncode == 0 and json.loads(r.stdout)["recorded"] == 1, r.stderr[-3000:]
+    samples = cp.read_dataset(str(folder))
+    recorded = {s["start"]: s for s in samples if s["view"] is None}
+    views = [s for s in samples if s["view"] is not None]
+    held_starts = [a for a, s in recorded.items() if s["proprio"][7] <= 0.5]
+    assert held_starts and views
+    assert sorted({v["start"] for v in views}) == sorted(held_starts)
+    for v in views:
+        s = recorded[v["start"]]
+        assert v["keypose_only"] and v["view"] in (0, 1) and v["proprio"][7] == s["proprio"][7]
+        np.testing.assert_array_equal(v["keypose"], s["keypose"])
+        assert np.linalg.norm(v["proprio"][:3] - s["proprio"][:3]) < 0.02  # a quarter of the 1 cm noise, 2 mm IK
+        assert np.abs(v["images"].astype(int) - s["images"]).mean() > 0.1  # the arm is seen in another posture
+
+
+@pytest.mark.parametrize("settings", [{"count": -1}, {"count": 33}, {"position_std": 0.5}, {"rotation_std_deg": float("nan")},
+                                      {"held_count": -1}, {"held_count": True}])
 def test_keyframe_views_refuse_bad_settings(settings):
     from harness.demos import KeyframeViews
 
