@@ -142,6 +142,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--command-line", default=None, help="the command that produced the results, for the header")
     p.add_argument("--wall", default=None, help="its wall time, for the header (default: the sweep's own record of its runs)")
     _add_json(p)
+    p = sub.add_parser("leaderboard", help="one paired ranking per task across results stores of different runs")
+    p.add_argument("stores", nargs="+", help="results stores (results.sqlite) of runs, machines or commits")
+    p.add_argument("--out", required=True, help="folder for README.md, index.html, ranking.csv, episodes.csv, plots/")
+    p.add_argument("--title", default="Leaderboard across runs")
+    _add_json(p)
     b = sub.add_parser("bench", help="benchmarks").add_subparsers(dest="bench_command", required=True)
     p = b.add_parser("policy", help="latency per macro step (encoder, each ghost stage, all denoising steps)")
     p.add_argument("--preset", default="cpu", choices=["smoke", "cpu", "paper"])
@@ -201,6 +206,10 @@ def main(argv: list[str] | None = None) -> int:
         from harness import report
 
         return report.main(args)
+    if args.command == "leaderboard":
+        from harness import leaderboard
+
+        return leaderboard.main(args)
     if args.command == "sweep":
         from harness import sweep
 
