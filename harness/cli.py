@@ -74,6 +74,11 @@ def build_parser() -> argparse.ArgumentParser:
                    help="the keyframe views' Gaussian noise: hand position (m per axis), hand rotation (degrees), "
                         "IK start posture (rad per joint) (default 0.01 8 0.3)")
     _add_json(p)
+    p = d.add_parser("export-lerobot", help="a demo folder as a LeRobot dataset (format v3.0: parquet + mp4)")
+    p.add_argument("demos", help="a folder of episode files (recorded with --all-frames for the camera videos)")
+    p.add_argument("--out", required=True, help="a new folder for the dataset")
+    p.add_argument("--no-video", action="store_true", help="the robot columns only (demos recorded at keyframes only)")
+    _add_json(p)
     p = d.add_parser("inspect", help="episode key, keyframes, channels, and a contact-sheet PNG")
     p.add_argument("path")
     p.add_argument("--sheet", default=None, help="contact sheet path (default: beside the episode, .png)")

@@ -149,6 +149,21 @@ def main(args) -> int:
             for f in summary["failed_seeds"]:
                 print(f"    seed {f['seed']}: {f['reason']} {f['detail']}")
         return 0
+    if args.demos_command == "export-lerobot":
+        from harness import lerobot_export
+
+        try:
+            summary = lerobot_export.export(Path(args.demos), Path(args.out), video=not args.no_video)
+            summary["check"] = lerobot_export.check(Path(args.out))
+        except lerobot_export.ExportError as e:
+            print(f"error: {e}", file=sys.stderr)
+            return 2
+        if args.json:
+            print(json.dumps(summary))
+        else:
+            print(f"{summary['episodes']} episodes, {summary['frames']} frames at {summary['fps']} Hz, "
+                  f"videos {', '.join(summary['videos']) or 'none'} -> {summary['out']} (format v3.0, checked)")
+        return 0
     if args.demos_command == "inspect":
         path = Path(args.path)
         sheet = Path(args.sheet) if args.sheet else path.with_suffix(".png")
