@@ -129,6 +129,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--workers", type=int, default=1)
     p.add_argument("--macro-budget", type=int, default=None, help="macro steps per episode (default: the task's budget)")
     _add_blend_ends(p)
+    _add_sampling_steps(p)
     _add_json(p)
     p = sub.add_parser("sweep", help="a resumable grid of demo, training and evaluation jobs (TOML spec)")
     p.add_argument("spec")

@@ -25,21 +25,25 @@ def episode_keys(task: str, episodes: int, seed_start: int | None) -> list[Episo
     return [EpisodeKey(task, i % len(cls.VARIATIONS), i, start + i) for i in range(episodes)]
 
 
-def make_policy(method: str, checkpoint: str | None, ghost_points=None, blend_ends: bool = False):
+def make_policy(method: str, checkpoint: str | None, ghost_points=None, blend_ends: bool = False, sampling_steps=None):
     """The policy `harness eval` runs. With `blend_ends` (diffuser.blend_ends on the same
-    weights) its rows carry the label "METHOD diffuser.blend_ends=true", as an ablation arm's,
-    so they pair with the plain method's on the same episodes and never mix with them."""
+    weights) its rows carry the label "METHOD diffuser.blend_ends=true", and with
+    `sampling_steps` (N DDIM steps, or "ddpm": RustPolicy) "METHOD diffuser.sampling_steps=N",
+    as an ablation arm's, so they pair with the plain method's on the same episodes and never
+    mix with them."""
     if method in ("expert", "expert_keyposes"):
-        if checkpoint or blend_ends:
-            raise ValueError(f"--method {method} takes no --checkpoint or --blend-ends (it is the scripted expert)")
+        if checkpoint or blend_ends or sampling_steps is not None:
+            raise ValueError(f"--method {method} takes no --checkpoint, --blend-ends or --sampling-steps (it is the scripted expert)")
         return ExpertPolicy(keyposes_only=method == "expert_keyposes")
     if not checkpoint:
         raise ValueError(f"--method {method} needs --checkpoint DIR (train one with harness train)")
-    p = RustPolicy(checkpoint, ghost_points, blend_ends)
+    p = RustPolicy(checkpoint, ghost_points, blend_ends, sampling_steps)
     if p.method != method:
         raise ValueError(f"{checkpoint}: is a {p.method} checkpoint, not {method}")
     if blend_ends:
-        p.method = store.arm_label(method, "diffuser.blend_ends", True)
+        p.method = store.arm_label(p.method, "diffuser.blend_ends", True)
+    if sampling_steps is not None:
+        p.method = store.arm_label(p.method, "diffuser.sampling_steps", sampling_steps)
     return p
 
 
@@ -178,8 +182,8 @@ def run_keys(task: str, policy, checkpoint: str | None, keys: list[EpisodeKey], 
 
 
 def _shard(args):
-    task, method, checkpoint, blend_ends, keys, *rest = args
-    run_keys(task, make_policy(method, checkpoint, blend_ends=blend_ends), checkpoint, keys, *rest)
+    task, method, checkpoint, inference, keys, *rest = args
+    run_keys(task, make_policy(method, checkpoint, **inference), checkpoint, keys, *rest)
     return len(keys)
 
 
@@ -210,12 +214,13 @@ def main(args) -> int:
         print(f"error: unknown task {args.task!r}; the suite has {', '.join(sorted(registry.TASKS))}", file=sys.stderr)
         return 2
     try:
-        policy = make_policy(args.method, args.checkpoint, blend_ends=args.blend_ends)
+        inference = {"blend_ends": args.blend_ends, "sampling_steps": args.sampling_steps}
+        policy = make_policy(args.method, args.checkpoint, **inference)
     except (ValueError, OSError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     ckpt_hash = policy.checkpoint_hash
-    label = policy.method  # the method, or "METHOD diffuser.blend_ends=true"
+    label = policy.method  # the method, or "METHOD diffuser.blend_ends=true" (an inference setting)
     camera = "perturbed" if args.camera_perturb else "default"
     keys = episode_keys(args.task, args.episodes, args.seed_start)
     todo = pending_keys(args.results, args.task, label, ckpt_hash, camera, keys)
@@ -227,7 +232,7 @@ def main(args) -> int:
                      progress=lambda row: bar.update(1), macro_budget=args.macro_budget, trace=args.trace, trace_demos=args.trace_demos)
         else:
             shards = [todo[i::args.workers] for i in range(args.workers)]
-            jobs = [(args.task, args.method, args.checkpoint, args.blend_ends, s, args.camera_perturb, args.results, args.record, None,
+            jobs = [(args.task, args.method, args.checkpoint, inference, s, args.camera_perturb, args.results, args.record, None,
                      args.macro_budget, args.trace, args.trace_demos) for s in shards if s]
             with mp.get_context("spawn").Pool(len(jobs)) as pool:
                 for n in pool.imap_unordered(_shard, jobs):

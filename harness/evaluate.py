@@ -127,7 +127,9 @@ class ExpertPolicy:
 class RustPolicy:
     """A checkpoint of the Rust policy crate (chained_policy.Policy)."""
 
-    def __init__(self, checkpoint: str, ghost_points=None, blend_ends: bool = False):
+    def __init__(self, checkpoint: str, ghost_points=None, blend_ends: bool = False, sampling_steps=None):
+        """`sampling_steps`: None, the checkpoint's own sampler; "ddpm", DDPM's ancestral
+        sampler over all K steps (the paper's); N, DDIM in N steps (same weights)."""
         import chained_policy as cp
 
         from harness.text import TextEncoder
@@ -138,6 +140,10 @@ class RustPolicy:
             self.policy.ghost_points = list(ghost_points)
         if blend_ends:
             self.policy.blend_ends = True  # refused, with the reason, for a checkpoint without a denoiser
+        if sampling_steps is not None:
+            if not (sampling_steps == "ddpm" or (isinstance(sampling_steps, int) and not isinstance(sampling_steps, bool))):
+                raise ValueError(f"sampling steps {sampling_steps!r}: \"ddpm\" or a number of DDIM steps")
+            self.policy.sampling_steps = None if sampling_steps == "ddpm" else sampling_steps
         meta = self.policy.meta
         self.method = meta["config"]["method"]
         self.checkpoint_hash = meta["weights_crc32"]

@@ -230,7 +230,8 @@ def plan(spec: Spec) -> list[Job]:
 
 
 # settings of a trained checkpoint, by the make_policy argument that sets them
-INFERENCE_FACTORS = {"ghost.inference_points": "ghost_points", "diffuser.blend_ends": "blend_ends"}
+INFERENCE_FACTORS = {"ghost.inference_points": "ghost_points", "diffuser.blend_ends": "blend_ends",
+                     "diffuser.sampling_steps": "sampling_steps"}
 
 
 @dataclasses.dataclass
@@ -266,6 +267,10 @@ class Ablation:
             raise ValueError(f"{path}: unknown camera setting {ab.camera!r}; use {', '.join(CAMERAS)}")
         if ab.factor == "diffuser.blend_ends" and (ab.method == "act3d_planner" or not all(isinstance(v, bool) for v in ab.values)):
             raise ValueError(f"{path}: diffuser.blend_ends takes true / false, for a method with a denoiser (not act3d_planner)")
+        if ab.factor == "diffuser.sampling_steps" and (ab.method == "act3d_planner" or not all(
+                v == "ddpm" or (isinstance(v, int) and not isinstance(v, bool) and v >= 2) for v in ab.values)):
+            raise ValueError(f"{path}: diffuser.sampling_steps takes \"ddpm\" (all K steps, the paper's sampler) or a "
+                             "number of DDIM steps >= 2, for a method with a denoiser (not act3d_planner)")
         if ab.factor not in INFERENCE_FACTORS:
             import chained_policy as cp
 

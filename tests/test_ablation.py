@@ -95,6 +95,8 @@ def test_ablation_spec_errors_name_the_problem(tmp_path):
         'factor = "diffuser.no_such_key"\nvalues = [1, 2]\ndefault = 1': "diffuser.no_such_key",
         'factor = "ghost.inference_points"\nvalues = [[1, 1, 1]]\ndefault = [2, 2, 2]': "not among the values",
         'factor = "diffuser.segment_length"\nvalues = [0, 50]\ndefault = 50': "segment_length",
+        'factor = "diffuser.sampling_steps"\nvalues = ["ddpm", 1]\ndefault = "ddpm"': "DDIM steps >= 2",
+        'factor = "diffuser.sampling_steps"\nvalues = ["ddim", 10]\ndefault = 10': "DDIM steps >= 2",
     }
     for body, message in bad.items():
         spec = _write(tmp_path, "a.toml", f'name = "a"\nbase = "{base}"\ntasks = ["close_door"]\nmethod = "chained_diffuser"\n'

@@ -212,9 +212,17 @@ def test_cli_train_eval_keyposes_and_bench(demo_dir, tmp_path):
     assert json.loads(r.stdout)["method"] == "chained_diffuser diffuser.blend_ends=true"
     from harness import results as store
     assert [row["method"] for row in store.rows(db)] == ["chained_diffuser diffuser.blend_ends=true"]
+    # DDIM in 4 steps on the same weights (with blended ends): rows under the label of both settings
+    r = run("eval", "--task", "close_door", "--method", "chained_diffuser", "--checkpoint", str(tmp_path / "cd"), "--episodes", "1",
+            "--seed-start", "0", "--macro-budget", "1", "--results", str(db), "--blend-ends", "--sampling-steps", "4", "--json")
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert json.loads(r.stdout)["method"] == "chained_diffuser diffuser.blend_ends=true diffuser.sampling_steps=4"
     r = run("eval", "--task", "close_door", "--method", "act3d_planner", "--checkpoint", str(out), "--episodes", "1",
             "--results", str(db), "--blend-ends")
     assert r.returncode == 2 and "no denoiser" in r.stderr, r.stderr[-2000:]
+    r = run("eval", "--task", "close_door", "--method", "chained_diffuser", "--checkpoint", str(tmp_path / "cd"), "--episodes", "1",
+            "--results", str(db), "--sampling-steps", "1")
+    assert r.returncode == 2 and "sampling_steps" in r.stderr and "Traceback" not in r.stderr, r.stderr[-2000:]
     for bad in ("1", "1000"):
         r = run("bench", "policy", "--preset", "smoke", "--method", "chained_diffuser", "--sampling-steps", bad, "--repeats", "1")
         assert r.returncode != 0 and "sampling_steps" in r.stderr, r.stderr[-2000:]
