@@ -29,9 +29,9 @@ benchmark: setup
 	TASKS="$(TASKS)" bash scripts/benchmark.sh $(PRESET)
 
 # one factor of one method varied on a benchmark's tasks (benchmarks/ablations/*.toml),
-# reported in results/ablations/NAME
+# reported in results/ablations/NAME; TASKS="a b" restricts it to some of its tasks
 ablation: setup
-	bash scripts/ablation.sh $(SPEC)
+	TASKS="$(TASKS)" bash scripts/ablation.sh $(SPEC)
 
 clean:
 	rm -rf target $(VENV)
