@@ -230,6 +230,8 @@ def plan(spec: Spec) -> list[Job]:
 
 
 # settings of a trained checkpoint, by the make_policy argument that sets them
+USER_THREADS = int(os.environ["OMP_NUM_THREADS"]) if os.environ.get("OMP_NUM_THREADS", "").isdigit() else None
+
 INFERENCE_FACTORS = {"ghost.inference_points": "ghost_points", "diffuser.blend_ends": "blend_ends",
                      "diffuser.sampling_steps": "sampling_steps"}
 
@@ -549,7 +551,9 @@ class PoolJobs:
 
     def __init__(self, workers: int):
         self.slots = workers
-        self.threads_alone = os.cpu_count() or 1
+        # a job alone takes every core, unless the user capped the threads (OMP_NUM_THREADS set
+        # before the sweep: the other cores are busy with something else)
+        self.threads_alone = USER_THREADS or os.cpu_count() or 1
         self.pool = mp.get_context("spawn").Pool(workers, maxtasksperchild=1)
 
     def __enter__(self):
