@@ -153,7 +153,7 @@ def plot(part: list[dict], path: Path, title: str) -> None:
     import matplotlib.pyplot as plt
 
     part = [r for r in part if r["rank"] is not None]
-    fig, ax = plt.subplots(figsize=(7, 0.45 * len(part) + 1.2))
+    fig, ax = plt.subplots(figsize=(9, 0.45 * len(part) + 1.2))
     ys = list(range(len(part)))[::-1]
     rates = [100 * r["rate"] for r in part]
     err = [[100 * (r["rate"] - r["lo"]) for r in part], [100 * (r["hi"] - r["rate"]) for r in part]]
