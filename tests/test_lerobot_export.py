@@ -21,7 +21,8 @@ def run(*args):
 @pytest.fixture(scope="module")
 def demos(tmp_path_factory):
     root = tmp_path_factory.mktemp("lerobot")
-    for name, episodes, extra in (("all", 2, ["--all-frames"]), ("keyframes", 1, [])):
+    # 64-pixel images: an all-frames episode renders every control step
+    for name, episodes, extra in (("all", 2, ["--all-frames", "--resolution", "64"]), ("keyframes", 1, ["--resolution", "64"])):
         r = run("demos", "record", "--task", TASK, "--episodes", str(episodes), "--out", str(root / name), *extra, "--json")
         assert r.returncode == 0 and json.loads(r.stdout)["recorded"] == episodes, r.stderr[-2000:]
     return root
@@ -39,7 +40,7 @@ def test_export_matches_the_mcap_files_and_the_format(demos, tmp_path):
     info = json.loads((out / "meta" / "info.json").read_text())
     assert info["codebase_version"] == "v3.0" and info["fps"] == 20 and info["total_episodes"] == 2
     assert info["total_frames"] == sum(s["frames_per_episode"])
-    assert info["features"]["observation.images.wrist"]["shape"] == [128, 128, 3]
+    assert info["features"]["observation.images.wrist"]["shape"] == [64, 64, 3]
     import pyarrow.parquet as pq
 
     data = pq.read_table(out / "data" / "chunk-000" / "file-000.parquet")
@@ -56,11 +57,11 @@ def test_export_matches_the_mcap_files_and_the_format(demos, tmp_path):
     raw = subprocess.run([__import__("imageio_ffmpeg").get_ffmpeg_exe(), "-loglevel", "error", "-i",
                           str(out / "videos" / "observation.images.wrist" / "chunk-000" / "file-000.mp4"),
                           "-f", "rawvideo", "-pix_fmt", "rgb24", "-"], capture_output=True).stdout
-    frames = np.frombuffer(raw, np.uint8).reshape(-1, 128, 128, 3)
+    frames = np.frombuffer(raw, np.uint8).reshape(-1, 64, 64, 3)
     from harness import mcap_schemas as S
 
     m = eps[0]["frames"][S.step_ns(5, 20.0)]["wrist"]["image"]
-    recorded = S.unb64(m["data"], np.uint8, (128, 128, 3))
+    recorded = S.unb64(m["data"], np.uint8, (64, 64, 3))
     assert np.abs(frames[5].astype(int) - recorded).mean() < 4.0
     # the check catches a broken folder
     (out / "meta" / "tasks.parquet").unlink()
