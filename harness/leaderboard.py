@@ -48,11 +48,6 @@ class Entry:
     preset: str
     train_seed: int | None
 
-    @property
-    def label(self) -> str:
-        seed = "" if self.train_seed is None else f", seed {self.train_seed}"
-        return f"{self.method} ({self.preset or 'no preset'}{seed}; {self.store})"
-
 
 def store_labels(paths: list[Path]) -> list[str]:
     """A short, unique label per store: its folder's name where that is unique, else the
