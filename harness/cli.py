@@ -114,9 +114,13 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("eval", help="closed-loop episodes of a policy on a task, into the results store")
     p.add_argument("--task", required=True)
     p.add_argument("--method", required=True, choices=["chained_diffuser", "act3d_planner", "act3d_regression", "openloop_diffusion", "expert",
-                                                       "expert_keyposes"],
-                   help="expert_keyposes: the expert's keyposes reached as act3d_planner reaches its own (its ceiling)")
-    p.add_argument("--checkpoint", default=None, help="checkpoint folder (not for --method expert)")
+                                                       "expert_keyposes", "remote"],
+                   help="expert_keyposes: the expert's keyposes reached as act3d_planner reaches its own (its ceiling); "
+                        "remote: a policy server (docs/POLICY_PROTOCOL.md) at --policy-address")
+    p.add_argument("--checkpoint", default=None, help="checkpoint folder (not for --method expert or remote)")
+    p.add_argument("--policy-address", default=None, metavar="HOST:PORT", help="with --method remote: the policy server")
+    p.add_argument("--policy-timeout", type=float, default=None, metavar="S",
+                   help="with --method remote: seconds to wait for one reply before the episode is a policy_error (default 300)")
     p.add_argument("--episodes", type=int, default=10)
     p.add_argument("--camera-perturb", action="store_true", help="shoulder cameras turned 20-30 deg (paper Table 4)")
     p.add_argument("--seed-start", type=int, default=None, help="first seed (default: the test range)")

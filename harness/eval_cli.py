@@ -10,7 +10,7 @@ import sys
 from pathlib import Path
 
 from harness import results as store
-from harness.evaluate import EpisodeKey, Executor, ExpertPolicy, RustPolicy
+from harness.evaluate import EpisodeKey, Executor, ExpertPolicy, PolicyError, RustPolicy
 from harness.stats import wilson_interval
 
 RECORD_EVERY = 4  # control steps between recorded frames (--record)
@@ -25,12 +25,28 @@ def episode_keys(task: str, episodes: int, seed_start: int | None) -> list[Episo
     return [EpisodeKey(task, i % len(cls.VARIATIONS), i, start + i) for i in range(episodes)]
 
 
-def make_policy(method: str, checkpoint: str | None, ghost_points=None, blend_ends: bool = False, sampling_steps=None):
+def make_policy(method: str, checkpoint: str | None, ghost_points=None, blend_ends: bool = False, sampling_steps=None,
+                policy_address: str | None = None, policy_timeout: float | None = None):
     """The policy `harness eval` runs. With `blend_ends` (diffuser.blend_ends on the same
     weights) its rows carry the label "METHOD diffuser.blend_ends=true", and with
     `sampling_steps` (N DDIM steps, or "ddpm": RustPolicy) "METHOD diffuser.sampling_steps=N",
     as an ablation arm's, so they pair with the plain method's on the same episodes and never
-    mix with them."""
+    mix with them. `remote`: the policy server at `policy_address` (harness.remote_policy),
+    whose settings are the server's own."""
+    if method == "remote":
+        if checkpoint or blend_ends or sampling_steps is not None or ghost_points:
+            raise ValueError("--method remote takes no --checkpoint, --blend-ends or --sampling-steps: the server loads "
+                             "the checkpoint and owns its settings (policy-server --help)")
+        if not policy_address:
+            raise ValueError("--method remote needs --policy-address HOST:PORT (a running policy server)")
+        from harness.remote_policy import DEFAULT_TIMEOUT_S, RemotePolicy
+
+        try:
+            return RemotePolicy(policy_address, policy_timeout or DEFAULT_TIMEOUT_S)
+        except PolicyError as e:
+            raise ValueError(str(e)) from e
+    if policy_address:
+        raise ValueError(f"--policy-address is for --method remote, not {method}")
     if method in ("expert", "expert_keyposes"):
         if checkpoint or blend_ends or sampling_steps is not None:
             raise ValueError(f"--method {method} takes no --checkpoint, --blend-ends or --sampling-steps (it is the scripted expert)")
@@ -137,9 +153,8 @@ def run_keys(task: str, policy, checkpoint: str | None, keys: list[EpisodeKey], 
 
     method = policy.method
     inner = tracer.policy if tracer is not None else policy
-    rust = getattr(inner, "policy", None)  # the chained_policy.Policy of a RustPolicy
-    resolution = rust.image_size if rust is not None else None
-    meta = rust.meta if rust is not None else {}
+    resolution = getattr(inner, "image_size", None)  # a learned policy's (None: the task's default)
+    meta = getattr(inner, "meta", {})  # its checkpoint's config.json: preset, training seed
     commit, host = git_commit(), machine()
     env = None
     encoder = getattr(inner, "encoder", None)  # a RustPolicy's text encoder; loaded on demand otherwise
@@ -214,7 +229,8 @@ def main(args) -> int:
         print(f"error: unknown task {args.task!r}; the suite has {', '.join(sorted(registry.TASKS))}", file=sys.stderr)
         return 2
     try:
-        inference = {"blend_ends": args.blend_ends, "sampling_steps": args.sampling_steps}
+        inference = {"blend_ends": args.blend_ends, "sampling_steps": args.sampling_steps,
+                     "policy_address": args.policy_address, "policy_timeout": args.policy_timeout}
         policy = make_policy(args.method, args.checkpoint, **inference)
     except (ValueError, OSError) as e:
         print(f"error: {e}", file=sys.stderr)

@@ -5,6 +5,8 @@ between macro steps. Stops on success or budget.
 
 Policies behind one interface (`reset(env, key)`, `act(observation) -> MacroAction`):
 - `RustPolicy`: a checkpoint of the Rust crate (every learned method);
+- `RemotePolicy` (harness.remote_policy): whatever serves the policy protocol
+  (docs/POLICY_PROTOCOL.md), e.g. the crate's `policy-server`;
 - `ExpertPolicy`: the scripted expert, run once physics-only from the episode's initial
   state, returning its own keyposes and segments (checks the executor, not a learner).
 `act3d_planner` returns a keypose only; the executor then moves there with mplib.
@@ -79,6 +81,16 @@ class EpisodeFailure(Exception):
 # Policies
 
 
+def policy_inputs(views: dict, cameras: list[str], proprio, tokens, mask) -> dict:
+    """What a learned policy reads (Policy.act, and the policy protocol's observation): the
+    policy's `cameras`, in its order, out of `views` (images, depth, intrinsics,
+    camera_to_world and their `cameras` names), the proprio and the instruction tokens."""
+    idx = [views["cameras"].index(c) for c in cameras]
+    return {"images": views["images"][idx], "depth": views["depth"][idx].astype(np.float32),
+            "intrinsics": views["intrinsics"][idx], "camera_to_world": views["camera_to_world"][idx],
+            "proprio": proprio, "instruction_tokens": tokens, "instruction_mask": mask}
+
+
 class ExpertPolicy:
     """The scripted expert behind the policy interface: at reset it runs the expert with
     physics only from the same initial state, keeps its commanded end-effector targets and
@@ -144,7 +156,8 @@ class RustPolicy:
             if not (sampling_steps == "ddpm" or (isinstance(sampling_steps, int) and not isinstance(sampling_steps, bool))):
                 raise ValueError(f"sampling steps {sampling_steps!r}: \"ddpm\" or a number of DDIM steps")
             self.policy.sampling_steps = None if sampling_steps == "ddpm" else sampling_steps
-        meta = self.policy.meta
+        meta = self.meta = self.policy.meta
+        self.image_size = self.policy.image_size
         self.method = meta["config"]["method"]
         self.checkpoint_hash = meta["weights_crc32"]
         self.cameras = self.policy.cameras
@@ -171,12 +184,7 @@ class RustPolicy:
         return np.asarray(self._twin.act(obs)["keypose"])
 
     def inputs(self, views: dict, proprio, tokens, mask) -> dict:
-        """What Policy.act reads: the policy's cameras out of `views` (images, depth,
-        intrinsics, camera_to_world and their `cameras` names), the proprio and instruction."""
-        idx = [views["cameras"].index(c) for c in self.cameras]
-        return {"images": views["images"][idx], "depth": views["depth"][idx].astype(np.float32),
-                "intrinsics": views["intrinsics"][idx], "camera_to_world": views["camera_to_world"][idx],
-                "proprio": proprio, "instruction_tokens": tokens, "instruction_mask": mask}
+        return policy_inputs(views, self.cameras, proprio, tokens, mask)
 
     def act(self, observation: dict) -> MacroAction:
         obs = self.inputs(observation, observation["proprio"], *self.instruction)

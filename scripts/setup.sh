@@ -76,5 +76,10 @@ if [ "$(cat "$STAMP_DIR/extension" 2>/dev/null)" != "$SRC_HASH" ] || ! "$VENV/bi
 else
   log "extension: policy module up to date"
 fi
+# the policy server (docs/POLICY_PROTOCOL.md): cargo rebuilds it only when a source changed
+if ! cargo build --release -q --bin policy-server --manifest-path policy/Cargo.toml; then
+  echo "[setup] error: building target/release/policy-server failed (see above)" >&2; exit 1
+fi
+log "policy server: target/release/policy-server"
 [ -x "$VENV/bin/harness" ] || { echo "[setup] error: .venv/bin/harness missing after install" >&2; exit 1; }
 log "done (run .venv/bin/harness doctor to check every component)"

@@ -5,7 +5,8 @@
 //! `denoiser` (the local trajectory diffuser), `train` (AdamW training, resumable), `checkpoint`
 //! (safetensors + config.json), `policy` (load + act), `geometry` (poses, SE(3), camera
 //! unprojection), `augment` (training-time crops of RGB-D views, proprioception noise), `dataset` (MCAP episode files into training samples), `rng`, `probe` (a
-//! tiny forward pass for `harness doctor`), and, with the `python` feature, the pyo3
+//! tiny forward pass for `harness doctor`), `protocol` (the policy protocol's messages and
+//! one served connection: the `policy-server` binary), and, with the `python` feature, the pyo3
 //! module `chained_policy` (conversion and errors only).
 
 pub mod act3d;
@@ -21,6 +22,7 @@ pub mod geometry;
 pub mod laps;
 pub mod policy;
 pub mod probe;
+pub mod protocol;
 pub mod rng;
 pub mod train;
 
