@@ -5,6 +5,8 @@ from __future__ import annotations
 import argparse
 import sys
 
+from harness.methods import EVAL_METHODS, LEARNED_METHODS, PRESETS
+
 
 def _add_json(p: argparse.ArgumentParser) -> None:
     p.add_argument("--json", action="store_true", help="print one JSON object instead of text")
@@ -86,8 +88,8 @@ def build_parser() -> argparse.ArgumentParser:
     _add_json(p)
     p = sub.add_parser("train", help="train a policy on a task's demos (resumable)")
     p.add_argument("--task", required=True)
-    p.add_argument("--method", required=True, choices=["chained_diffuser", "act3d_planner", "act3d_regression", "openloop_diffusion"])
-    p.add_argument("--preset", default="cpu", choices=["smoke", "cpu", "paper"])
+    p.add_argument("--method", required=True, choices=LEARNED_METHODS)
+    p.add_argument("--preset", default="cpu", choices=PRESETS)
     p.add_argument("--out", required=True, help="checkpoint folder (a rerun resumes from its last checkpoint)")
     p.add_argument("--demos", nargs="+", default=None, help="demo folders (default: demos/TASK)")
     p.add_argument("--valid-demos", nargs="+", default=None, help="held-out demo folders: report keypose errors on them")
@@ -113,8 +115,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--title", default=None)
     p = sub.add_parser("eval", help="closed-loop episodes of a policy on a task, into the results store")
     p.add_argument("--task", required=True)
-    p.add_argument("--method", required=True, choices=["chained_diffuser", "act3d_planner", "act3d_regression", "openloop_diffusion", "expert",
-                                                       "expert_keyposes", "remote"],
+    p.add_argument("--method", required=True, choices=EVAL_METHODS,
                    help="expert_keyposes: the expert's keyposes reached as act3d_planner reaches its own (its ceiling); "
                         "remote: a policy server (docs/POLICY_PROTOCOL.md) at --policy-address")
     p.add_argument("--checkpoint", default=None, help="checkpoint folder (not for --method expert or remote)")
@@ -159,8 +160,8 @@ def build_parser() -> argparse.ArgumentParser:
     _add_json(p)
     b = sub.add_parser("bench", help="benchmarks").add_subparsers(dest="bench_command", required=True)
     p = b.add_parser("policy", help="latency per macro step (encoder, each ghost stage, all denoising steps)")
-    p.add_argument("--preset", default="cpu", choices=["smoke", "cpu", "paper"])
-    p.add_argument("--method", default="chained_diffuser", choices=["chained_diffuser", "act3d_planner", "act3d_regression", "openloop_diffusion"])
+    p.add_argument("--preset", default="cpu", choices=PRESETS)
+    p.add_argument("--method", default="chained_diffuser", choices=LEARNED_METHODS)
     p.add_argument("--checkpoint", default=None, help="a trained checkpoint (default: an untrained network of --preset)")
     p.add_argument("--ghost-points", type=int, nargs=3, default=None, metavar=("S1", "S2", "S3"))
     _add_sampling_steps(p)
@@ -169,8 +170,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--repeats", type=int, default=5)
     _add_json(p)
     p = b.add_parser("train", help="training steps/s and the time of each part of a step, on real demo samples")
-    p.add_argument("--preset", default="cpu", choices=["smoke", "cpu", "paper"])
-    p.add_argument("--method", default="act3d_planner", choices=["chained_diffuser", "act3d_planner", "act3d_regression", "openloop_diffusion"])
+    p.add_argument("--preset", default="cpu", choices=PRESETS)
+    p.add_argument("--method", default="act3d_planner", choices=LEARNED_METHODS)
     p.add_argument("--task", default="open_fridge", help="whose demos (default: demos/TASK, else 2 recorded into runs/bench/demos)")
     p.add_argument("--demos", nargs="+", default=None, help="demo folders to train on")
     p.add_argument("--steps", type=int, default=20, help="timed steps")

@@ -11,6 +11,7 @@ from pathlib import Path
 
 from harness import results as store
 from harness.evaluate import EpisodeKey, Executor, ExpertPolicy, PolicyError, RustPolicy
+from harness.methods import EXPERT_METHODS, REMOTE_METHOD
 from harness.stats import wilson_interval
 
 RECORD_EVERY = 4  # control steps between recorded frames (--record)
@@ -33,7 +34,7 @@ def make_policy(method: str, checkpoint: str | None, ghost_points=None, blend_en
     as an ablation arm's, so they pair with the plain method's on the same episodes and never
     mix with them. `remote`: the policy server at `policy_address` (harness.remote_policy),
     whose settings are the server's own."""
-    if method == "remote":
+    if method == REMOTE_METHOD:
         if checkpoint or blend_ends or sampling_steps is not None or ghost_points:
             raise ValueError("--method remote takes no --checkpoint, --blend-ends or --sampling-steps: the server loads "
                              "the checkpoint and owns its settings (policy-server --help)")
@@ -47,7 +48,7 @@ def make_policy(method: str, checkpoint: str | None, ghost_points=None, blend_en
             raise ValueError(str(e)) from e
     if policy_address:
         raise ValueError(f"--policy-address is for --method remote, not {method}")
-    if method in ("expert", "expert_keyposes"):
+    if method in EXPERT_METHODS:
         if checkpoint or blend_ends or sampling_steps is not None:
             raise ValueError(f"--method {method} takes no --checkpoint, --blend-ends or --sampling-steps (it is the scripted expert)")
         return ExpertPolicy(keyposes_only=method == "expert_keyposes")

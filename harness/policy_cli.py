@@ -12,9 +12,6 @@ from pathlib import Path
 import numpy as np
 
 from harness import control
-
-METHODS = ("chained_diffuser", "act3d_planner", "act3d_regression", "openloop_diffusion")
-PRESETS = ("smoke", "cpu", "paper")
 DEMOS_ROOT = Path("demos")
 
 

@@ -21,9 +21,9 @@ import sys
 from pathlib import Path
 
 from harness import results as store
+from harness.methods import METHOD_ORDER
 from harness.stats import wilson_interval
 
-METHOD_ORDER = ["chained_diffuser", "act3d_planner", "act3d_regression", "openloop_diffusion", "expert"]
 
 
 def mcnemar_exact(b: int, c: int) -> float:

@@ -61,10 +61,9 @@ import tomllib
 import traceback
 from pathlib import Path
 
-from harness.policy_cli import METHODS, PRESETS
+from harness.methods import LEARNED_METHODS, METHOD_ORDER, PRESETS
 from harness.results import arm_label
 
-ALL_METHODS = METHODS + ("expert",)
 CAMERAS = ("default", "perturbed")
 
 
@@ -133,8 +132,8 @@ class Spec:
             if t not in registry.TASKS:
                 raise ValueError(f"{path}: unknown task {t!r}; the suite has {', '.join(sorted(registry.TASKS))}")
         for m in spec.methods:
-            if m not in ALL_METHODS:
-                raise ValueError(f"{path}: unknown method {m!r}; methods: {', '.join(ALL_METHODS)}")
+            if m not in METHOD_ORDER:
+                raise ValueError(f"{path}: unknown method {m!r}; methods: {', '.join(METHOD_ORDER)}")
         for c in spec.cameras:
             if c not in CAMERAS:
                 raise ValueError(f"{path}: unknown camera setting {c!r}; use {', '.join(CAMERAS)}")
@@ -256,8 +255,8 @@ class Ablation:
     def load(path: str | Path) -> "Ablation":
         ab = Ablation(**_read_spec(path, Ablation))
         base = ab.base_spec()
-        if ab.method not in METHODS:
-            raise ValueError(f"{path}: method {ab.method!r}; an ablation varies a learned method: {', '.join(METHODS)}")
+        if ab.method not in LEARNED_METHODS:
+            raise ValueError(f"{path}: method {ab.method!r}; an ablation varies a learned method: {', '.join(LEARNED_METHODS)}")
         if ab.method not in base.methods:
             raise ValueError(f"{path}: the base spec {ab.base} does not train {ab.method}")
         outside = [t for t in ab.tasks if t not in base.tasks]

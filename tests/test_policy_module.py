@@ -85,3 +85,9 @@ def test_unproject_synthetic_camera():
 def test_forward_check_is_seeded():
     a, b = cp.forward_check(3), cp.forward_check(3)
     assert a["checksum"] == b["checksum"] and a["shape"] == [2, 16, 24]
+
+
+def test_the_crate_and_the_harness_name_the_same_methods_and_presets():
+    from harness.methods import LEARNED_METHODS, PRESETS
+
+    assert tuple(cp.METHODS) == LEARNED_METHODS and tuple(cp.PRESETS) == PRESETS

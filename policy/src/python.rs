@@ -683,6 +683,9 @@ fn chained_policy(m: &Bound<'_, PyModule>) -> PyResult<()> {
     // libtorch_python must be initialised by torch itself before any tensor work here.
     m.py().import("torch")?;
     m.add("__version__", env!("CARGO_PKG_VERSION"))?;
+    // the crate's learned methods and presets (harness.methods names them for the CLI; a test holds them equal)
+    m.add("METHODS", crate::config::METHODS.to_vec())?;
+    m.add("PRESETS", crate::config::PRESETS.to_vec())?;
     m.add_function(wrap_pyfunction!(pose_compose, m)?)?;
     m.add_function(wrap_pyfunction!(pose_inverse, m)?)?;
     m.add_function(wrap_pyfunction!(pose_canonical, m)?)?;
