@@ -28,7 +28,21 @@ START=$(date +%s)
 STATUS=0
 $HARNESS sweep "$SPEC" "${TASK_ARGS[@]}" || STATUS=$?
 WALL=$(( $(date +%s) - START ))
+# the command that makes the whole store: a run restricted to some tasks resumes a store that
+# may hold others from earlier runs, so name every task the store holds (in the spec's order)
+STORED=$(.venv/bin/python - "$SPEC" "$OUT/results.sqlite" <<'PY'
+import sqlite3, sys, tomllib
+spec, store = sys.argv[1], sys.argv[2]
+try:
+    held = {t for (t,) in sqlite3.connect(store).execute("select distinct task from episodes")}
+except sqlite3.Error:
+    held = set()
+print(" ".join(t for t in tomllib.load(open(spec, "rb"))["tasks"] if t in held))
+PY
+)
+ALL=$(.venv/bin/python -c "import tomllib; print(' '.join(tomllib.load(open('$SPEC','rb'))['tasks']))")
+if [ -n "${TASKS:-}" ] && [ "$STORED" != "$ALL" ]; then CMD="make benchmark PRESET=$PRESET TASKS=\"${STORED:-$TASKS}\""; else CMD="make benchmark PRESET=$PRESET"; fi
 $HARNESS report "$OUT/results.sqlite" --out "$REPORT" --title "$TITLE" ${LABEL:+--label "$LABEL"} --demos "$DEMOS" \
-  --command-line "make benchmark PRESET=$PRESET${TASKS:+ TASKS=\"$TASKS\"}"
+  --command-line "$CMD"
 echo "[benchmark] wrote $REPORT/README.md (this run of the sweep: ${WALL} s; the report counts all its runs)"
 exit $STATUS

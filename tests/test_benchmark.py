@@ -23,8 +23,10 @@ def test_smoke_benchmark_runs_the_whole_pipeline_and_reports():
     for method in ("chained_diffuser", "act3d_planner", "act3d_regression", "openloop_diffusion", "expert"):
         assert f"| {method} (measured) |" in report, method
     assert "reported (RLBench)" in report
+    # the header's command remakes the whole store: every task it holds, not only this run's
+    command = next(line for line in report.splitlines() if line.startswith("- command:"))
     for task in TASKS.split():
-        assert task in report
+        assert task in report and task in command
     assert (ROOT / "runs/benchmark/smoke/report/per_task.csv").exists()
     assert (ROOT / "runs/benchmark/smoke/report/success_default.png").exists()
 
