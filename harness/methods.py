@@ -14,3 +14,10 @@ EVAL_METHODS = LEARNED_METHODS + EXPERT_METHODS + (REMOTE_METHOD,)
 # methods, then the expert
 METHOD_ORDER = LEARNED_METHODS + ("expert",)
 PRESETS = ("smoke", "cpu", "paper")
+
+
+def in_table_order(labels) -> list[str]:
+    """Method labels as tables list them: METHOD_ORDER's first, then any other (a remote
+    policy's "remote:METHOD", an ablation arm's "METHOD FACTOR=VALUE") sorted."""
+    labels = set(labels)
+    return [m for m in METHOD_ORDER if m in labels] + sorted(labels - set(METHOD_ORDER))

@@ -21,7 +21,7 @@ import sys
 from pathlib import Path
 
 from harness import results as store
-from harness.methods import METHOD_ORDER
+from harness.methods import METHOD_ORDER, in_table_order
 from harness.stats import wilson_interval
 
 
@@ -89,7 +89,7 @@ def paired(df):
 
     key = ["task", "camera", "variation", "episode_index", "seed"]
     rows = []
-    methods = [m for m in METHOD_ORDER if m in set(df["method"])] + sorted(set(df["method"]) - set(METHOD_ORDER))
+    methods = in_table_order(df["method"])
     for a, b in itertools.combinations(methods, 2):
         da = df.filter(pl.col("method") == a).select(key + ["train_seed", pl.col("success_once").alias("sa")])
         db = df.filter(pl.col("method") == b).select(key + ["train_seed", pl.col("success_once").alias("sb")])
@@ -129,7 +129,7 @@ def group_table(pt, tasks: list[str], camera: str, reported: dict, methods: list
     tasks = [t for t in tasks if t in set(part["task"])]
     if not tasks:
         return []
-    methods = [m for m in (methods or METHOD_ORDER) if m in set(part["method"])]
+    methods = [m for m in methods if m in set(part["method"])] if methods else in_table_order(part["method"])
     lines = [f"| {header} | " + " | ".join(tasks) + " | mean (pooled) |", "| --- |" + " --- |" * (len(tasks) + 1)]
     for m in methods:
         cells, kk, nn = [], 0, 0
@@ -184,7 +184,7 @@ def plots(pt, out: Path) -> list[str]:
     for camera in sorted(set(pt["camera"])):
         part = pt.filter(pl.col("camera") == camera)
         tasks = sorted(set(part["task"]))
-        methods = [m for m in METHOD_ORDER if m in set(part["method"])]
+        methods = in_table_order(part["method"])
         fig, ax = plt.subplots(figsize=(max(6, 1.1 * len(tasks) * max(1, len(methods)) / 2), 4))
         width = 0.8 / max(1, len(methods))
         for i, m in enumerate(methods):
@@ -210,7 +210,7 @@ def plots(pt, out: Path) -> list[str]:
         written.append(str(path))
     if {"default", "perturbed"} <= set(pt["camera"]):
         fig, ax = plt.subplots(figsize=(5, 4))
-        for m in [m for m in METHOD_ORDER if m in set(pt["method"])]:
+        for m in in_table_order(pt["method"]):
             ys = []
             for camera in ("default", "perturbed"):
                 r = pt.filter((pl.col("method") == m) & (pl.col("camera") == camera))
