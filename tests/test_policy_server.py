@@ -61,7 +61,10 @@ class Server:
 
 @pytest.fixture
 def server(server_binary, checkpoint):
-    s = Server(server_binary, checkpoint)
+    import torch  # the libtorch chained_policy runs on: the server's pool as large as this process's,
+    # so their reductions add in the same order (bit-for-bit equality needs the same thread count)
+
+    s = Server(server_binary, checkpoint, "--threads", str(torch.get_num_threads()))
     yield s
     s.stop()
 
