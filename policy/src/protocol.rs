@@ -315,8 +315,7 @@ fn encode(reply: &Reply) -> Vec<u8> {
 /// that cannot be read (a closed stream, an oversized header) ends it. A panic inside the
 /// policy becomes an error reply and the policy is loaded afresh.
 pub fn serve_connection(stream: &mut (impl Read + Write), checkpoint: &Path, settings: &ServeSettings, server: &str) -> Result<(), FrameError> {
-    let mut policy: Option<Policy> = None;
-    let mut greeted = false;
+    let mut policy: Option<Policy> = None; // Some once the handshake loaded it
     loop {
         let frame = match read_frame(stream) {
             Ok(f) => f,
@@ -336,28 +335,26 @@ pub fn serve_connection(stream: &mut (impl Read + Write), checkpoint: &Path, set
             },
             Ok(Request::Hello { .. }) => match policy.take().map_or_else(|| settings.load(checkpoint), Ok) {
                 Ok(p) => {
-                    greeted = true;
                     let info = policy_info(&p, settings);
                     policy = Some(p);
                     Reply::Hello { protocol: PROTOCOL_VERSION, server: server.into(), policy: info }
                 }
                 Err(e) => Reply::Error { message: format!("cannot load {}: {e}", checkpoint.display()) },
             },
-            Ok(_) if !greeted => Reply::Error { message: "send hello first (the handshake states the protocol version)".into() },
+            Ok(_) if policy.is_none() => Reply::Error { message: "send hello first (the handshake states the protocol version)".into() },
             Ok(Request::Reset { sampling_seed, .. }) => {
-                policy.as_ref().expect("greeted").reseed(sampling_seed);
+                policy.as_ref().expect("checked above").reseed(sampling_seed);
                 Reply::Ready {}
             }
             Ok(Request::Act { observation }) => match observation.decode() {
                 Err(m) => Reply::Error { message: format!("observation: {m}") },
                 Ok(obs) => {
-                    let p = policy.as_ref().expect("greeted");
+                    let p = policy.as_ref().expect("checked above");
                     match std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| p.act(&obs))) {
                         Ok(Ok(a)) => action_reply(&a),
                         Ok(Err(e)) => Reply::Error { message: e.to_string() },
                         Err(_) => {
-                            policy = settings.load(checkpoint).ok();
-                            greeted = policy.is_some();
+                            policy = settings.load(checkpoint).ok(); // None: the next request asks for a new hello
                             Reply::Error { message: "the policy panicked on this observation (see the server's log); it was reloaded".into() }
                         }
                     }
