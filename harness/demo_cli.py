@@ -48,7 +48,6 @@ def contact_sheet(ep: dict, out: Path) -> Path:
     import cv2
     from PIL import Image
 
-    from harness import mcap_schemas as S
     from harness.dataset import camera_arrays
 
     tcp = np.asarray([m["tcp_pose"][:3] for m in ep["robot_state"]])

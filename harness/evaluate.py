@@ -23,15 +23,12 @@ import numpy as np
 from scipy.spatial.transform import Rotation, Slerp
 
 from harness import control
+from harness.follower import MAX_CATCH_UP, SETTLE_STEPS, FollowFailure, PoseFollower
 from harness.keyframes import extract_keyframes
 from harness.segments import SEGMENT_LENGTH, resample_segment
-from tasks.base import success_of
 
 WAYPOINT_HZ = control.WAYPOINT_HZ
-REACH_TOLERANCE = 0.005  # m: after a segment, hold its last pose until the TCP is this close
-MAX_CATCH_UP = 20  # control steps
-SETTLE_STEPS = 5  # control steps held after every segment (the arm stops)
-GRIP_SETTLE_STEPS = 10  # ... and after a segment that opens or closes the gripper (as the expert's Grip)
+GRIP_SETTLE_STEPS = 10  # control steps held after a segment that opens or closes the gripper (as the expert's Grip)
 # The Panda's Cartesian velocity limits (harness.control): a segment whose waypoints, followed
 # at 10 Hz, move the TCP faster ends the episode as `safety_limit`, as the robot's controller
 # would refuse it, so a success reached by thrashing through the scene is not one. (How the
@@ -288,37 +285,28 @@ class Executor:
         finally:
             self.task.skip_observation, self.task.render_cameras = True, None
         res.render_s += time.perf_counter() - t
-        obs["proprio"] = np.concatenate([control.tcp_pose(self.env), [self.gripper]])
+        obs["proprio"] = np.concatenate([control.tcp_pose(self.env), [self.follower.gripper]])
         obs["macro_step"] = macro_step
         if self.record_every:
             res.frames.append((res.control_steps, obs))
         return obs
 
-    def step(self, res: EpisodeResult, target: np.ndarray) -> None:
-        if res.control_steps >= self.control_budget:
-            raise EpisodeFailure("timeout", f"control step budget {self.control_budget} exhausted")
-        t = time.perf_counter()
-        self.gripper = float(target[7])
-        info = self.env.step(control.ee_action(self.env, target[:7], self.gripper))[4]
-        res.control_steps += 1
+    def after_step(self, res: EpisodeResult, target: np.ndarray) -> None:
+        """The executor's bookkeeping after each of the follower's control steps."""
+        res.control_steps = self.follower.steps
+        res.success_once = self.follower.success_once
         if self.record_every:
             self.log_state(res, target)
-        q = control.qpos(self.env)
-        if not np.all(np.isfinite(q)):
-            raise EpisodeFailure("sim_unstable", f"non-finite robot state after control step {res.control_steps}")
         # measured, stored, not enforced: the experts' own moves pass the joint limits now and
         # then (inverse-kinematics branch flips of the pose controller; results/executor_speed)
         res.peak_arm_speed = max(res.peak_arm_speed, float(np.max(np.abs(control.qvel(self.env)[:control.ARM_JOINTS]) / self.speed_limits)))
-        if success_of(info):
-            res.success_once = True
-        res.physics_s += time.perf_counter() - t
         if self.record_every and res.control_steps % self.record_every == 0:
             self.observe(res, -1)
 
     def log_state(self, res: EpisodeResult, target: np.ndarray | None) -> None:
         """The robot state after `res.control_steps` steps (demo schema's RobotState)."""
         res.states.append({"step": res.control_steps, "tcp_pose": control.tcp_pose(self.env).tolist(),
-                           "gripper": control.gripper_openness(self.env), "gripper_target": self.gripper,
+                           "gripper": control.gripper_openness(self.env), "gripper_target": self.follower.gripper,
                            "qpos": control.qpos(self.env).tolist(), "qvel": control.qvel(self.env).tolist(),
                            "action": (np.zeros(8) if target is None else np.asarray(target, float)).tolist()})
 
@@ -331,7 +319,7 @@ class Executor:
         t = time.perf_counter()
         start = control.tcp_pose(self.env)
         try:
-            if np.linalg.norm(keypose[:3] - start[:3]) < CONTACT_MOVE_M or self.gripper < 0.5:
+            if np.linalg.norm(keypose[:3] - start[:3]) < CONTACT_MOVE_M or self.follower.gripper < 0.5:
                 poses = interpolate(start, keypose[:7], 1.0 / self.freq, 0.08)
             else:
                 if self._planner is None:
@@ -345,11 +333,12 @@ class Executor:
             res.planner_s += time.perf_counter() - t
         if not poses:
             poses = [keypose[:7]]
-        return [np.concatenate([p, [self.gripper]]) for p in poses[:-1]] + [np.concatenate([poses[-1], [keypose[7]]])]
+        return [np.concatenate([p, [self.follower.gripper]]) for p in poses[:-1]] + [np.concatenate([poses[-1], [keypose[7]]])]
 
     def run(self, key: EpisodeKey) -> EpisodeResult:
         res = EpisodeResult()
         t0 = time.perf_counter()
+        self.follower = None
         try:
             self.env.reset(seed=key.seed, options={"variation": key.variation})
             self.task.skip_observation = True
@@ -357,7 +346,7 @@ class Executor:
                 self.policy.reset(self.env, key)
             except Exception as e:  # noqa: BLE001 - a policy that cannot start is a policy error
                 raise EpisodeFailure("policy_error", f"reset: {type(e).__name__}: {e}") from e
-            self.gripper = control.gripper_openness(self.env)
+            self.follower = PoseFollower(self.env, self.control_budget, after_step=lambda target: self.after_step(res, target))
             if self.record_every:
                 self.log_state(res, None)
             while res.macro_steps < self.macro_budget and not res.success_once:
@@ -371,7 +360,7 @@ class Executor:
                     raise EpisodeFailure("policy_error", f"{type(e).__name__}: {e}") from e
                 res.policy_s += action.policy_s
                 res.macro_steps += 1
-                gripper_before = self.gripper
+                gripper_before = self.follower.gripper
                 if action.segment is None:
                     targets = self.planned_targets(res, np.asarray(action.keypose, dtype=float))
                 else:
@@ -384,26 +373,16 @@ class Executor:
                                           "segment": None if action.segment is None else np.asarray(action.segment, float).tolist(),
                                           "path": [np.asarray(t[:3], float).tolist() for t in targets],
                                           "ghosts": action.ghosts})
-                for target in targets:
-                    self.step(res, target)
-                    for _ in range(MAX_LAG_HOLD):
-                        if res.success_once or np.linalg.norm(control.tcp_pose(self.env)[:3] - target[:3]) <= LAG_LIMIT:
-                            break
-                        self.step(res, target)
-                    if res.success_once:
-                        break
-                last = targets[-1] if targets else np.concatenate([control.tcp_pose(self.env), [self.gripper]])
-                for _ in range(MAX_CATCH_UP):
-                    if res.success_once or np.linalg.norm(control.tcp_pose(self.env)[:3] - last[:3]) <= REACH_TOLERANCE:
-                        break
-                    self.step(res, last)
+                follower = self.follower
+                follower.follow(targets, lag_limit=LAG_LIMIT, max_lag_hold=MAX_LAG_HOLD, stop_on_success=True)
+                last = targets[-1] if targets else np.concatenate([control.tcp_pose(self.env), [follower.gripper]])
+                follower.arrive(last, stop_on_success=True)
                 settle = GRIP_SETTLE_STEPS if abs(last[7] - gripper_before) > 0.5 else SETTLE_STEPS
-                for _ in range(0 if res.success_once else settle):
-                    self.step(res, last)
+                follower.hold(0 if follower.success_once else settle, last)
             if not res.success_once:
                 res.failure_reason = "timeout"
                 res.failure_detail = f"{res.macro_steps} macro steps: {self.task.failure_detail()}"
-        except EpisodeFailure as e:
+        except (EpisodeFailure, FollowFailure) as e:
             res.failure_reason, res.failure_detail = e.reason, e.detail
         except Exception as e:  # noqa: BLE001 - recorded, never hidden
             res.failure_reason = "harness_error"
@@ -416,5 +395,7 @@ class Executor:
         res.success_once = res.success_once or res.success_at_end
         if res.success_once:
             res.failure_reason, res.failure_detail = None, ""
+        if self.follower is not None:  # (a step that failed ran no after_step)
+            res.control_steps, res.physics_s = self.follower.steps, self.follower.physics_s
         res.wall_s = time.perf_counter() - t0
         return res

@@ -6,25 +6,12 @@ from __future__ import annotations
 import json
 import statistics
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
 
 from harness import control
-DEMOS_ROOT = Path("demos")
-
-
-def demo_folders(task: str, demos: list[str] | None) -> list[Path]:
-    folders = [Path(d) for d in demos] if demos else [DEMOS_ROOT / task]
-    for f in folders:
-        if not f.is_dir() or not any(f.glob("*.mcap")):
-            raise SystemExit(
-                f"error: no demos in {f}; record them first: harness demos record --task {task} --episodes 10 --out {f}"
-            )
-    return folders
-
-
+from harness.training import apply_override, demo_folders
 def error_summary(errors: list[dict]) -> dict:
     pos = np.array([e["position_error_m"] for e in errors]) * 100.0
     rot = np.array([e["rotation_error_deg"] for e in errors])
@@ -63,26 +50,6 @@ def stage_summary(errors: list[dict]) -> dict:
     first = [e["stage_position_errors_m"] for e in errors if e.get("stage_position_errors_m") and e["start"] == 0]
     med = lambda rows: [round(float(v), 3) for v in np.median(np.array(rows) * 100.0, axis=0)]  # noqa: E731
     return {"stage_position_error_cm_median": med(stages), "first_keypose_stage_position_error_cm_median": med(first) if first else None}
-
-
-def apply_override(cfg: dict, item: str) -> None:
-    """`section.key=value` (value as JSON, else a string) into a config dict."""
-    if "=" not in item:
-        raise ValueError(f"--set {item!r}: expected KEY=VALUE, e.g. diffuser.prediction_type=sample")
-    path, raw = item.split("=", 1)
-    try:
-        value = json.loads(raw)
-    except json.JSONDecodeError:
-        value = raw
-    node = cfg
-    keys = path.split(".")
-    for k in keys[:-1]:
-        if not isinstance(node.get(k), dict):
-            raise ValueError(f"--set {item!r}: the config has no section {k!r}")
-        node = node[k]
-    if keys[-1] not in node:
-        raise ValueError(f"--set {item!r}: the config has no key {path!r}")
-    node[keys[-1]] = value
 
 
 # The executor's speed check (harness.evaluate.check_segment_speed) as a turn between
@@ -128,7 +95,11 @@ def train(args) -> int:
     if args.task not in registry.TASKS:
         print(f"error: unknown task {args.task!r}; the suite has {', '.join(sorted(registry.TASKS))}", file=sys.stderr)
         return 2
-    folders = demo_folders(args.task, args.demos)
+    try:
+        folders = demo_folders(args.task, args.demos)
+    except FileNotFoundError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
     cfg = cp.default_config(args.preset, args.method)
     if args.steps is not None:
         cfg["training"]["steps"] = args.steps

@@ -198,7 +198,7 @@ def controller_tracking(task: str, seed: int, controller: str, reference: str = 
     state: how far the TCP of the replay is from the reference's at each control step, and
     whether the replay still solves the task."""
     from harness import control
-    from tasks.base import success_of
+    from harness.follower import success_of
     from tasks.expert import ExpertRunner
 
     env, _ = registry.make_env(task, control_mode=reference)

@@ -18,6 +18,7 @@ from mani_skill.utils import sapien_utils
 from mani_skill.utils.building.ground import build_ground
 
 from harness import control
+from harness.follower import success_of
 from tasks import rig
 
 TABLE_SIZE = (1.6, 1.4, 0.05)  # m (x, y, thickness); its top is z = 0
@@ -25,13 +26,6 @@ TABLE_CENTER_X = 0.1  # m
 FLOOR_Z = -0.75  # m, the floor under the table
 # Panda resting configuration (7 arm joints + 2 finger joints), arm above the table.
 PANDA_REST_QPOS = np.array([0.0, np.pi / 8, 0.0, -5 * np.pi / 8, 0.0, 3 * np.pi / 4, np.pi / 4, 0.04, 0.04])
-
-
-def success_of(info: dict) -> bool:
-    """The success flag of an `evaluate()` result, or of the info that `env.step` returns
-    (ManiSkill fills it from `evaluate()` after the step: reading it there saves a second
-    evaluation per control step)."""
-    return bool(np.asarray(info["success"]).reshape(-1)[0])
 
 
 class RigTask(BaseEnv):

@@ -18,7 +18,7 @@ from scipy.spatial.transform import Rotation
 
 from tasks import build, expert
 from tasks.base import RigTask
-from tasks.registry import env_id, register_task
+from tasks.registry import register_task
 
 # The hand approaches the door face (door +x) pitched 20 degrees down, fingers closing
 # vertically across the horizontal lever. Columns: the hand's x, y, z in the door frame.

@@ -24,15 +24,12 @@ import numpy as np
 from scipy.spatial.transform import Rotation, Slerp
 
 from harness import control
+from harness.follower import SETTLE_STEPS, FollowFailure, PoseFollower
 from harness.planner import PlanningFailure, panda_planner, plan_to_pose, plan_via_pose
-from tasks.base import success_of
 
 LINEAR_SPEED = 0.20  # m/s, Cartesian moves
 CONTACT_SPEED = 0.08  # m/s, moves in contact (pushes, pulls, wipes)
 ANGULAR_SPEED = 1.2  # rad/s
-SETTLE_STEPS = 5  # control steps held after every segment (the arm stops: a keyframe)
-REACH_TOLERANCE = 0.005  # m: after a move, hold (up to MAX_CATCH_UP steps) until the TCP is this close
-MAX_CATCH_UP = 20
 GRIP_STEPS = 10  # control steps to open or close the gripper
 DETOUR_MIN_MOVE = 0.15  # m: shorter free moves are never detoured (ExpertRunner's `detour`)
 PERTURBATION_STREAM = 11  # random stream of a perturbed demonstration (apart from the task's own draws)
@@ -247,10 +244,7 @@ class ExpertRunner:
         self._rng = np.random.default_rng([perturbation.seed, PERTURBATION_STREAM]) if self.perturbation else None
         self.task = env.unwrapped
         self.dt = 1.0 / self.task.control_freq
-        self.max_steps = max_control_steps or self.task.CONTROL_STEP_BUDGET
-        self.steps = 0
-        self.success_once = False
-        self.target_gripper = control.gripper_openness(env)
+        self.follower = PoseFollower(env, max_control_steps or self.task.CONTROL_STEP_BUDGET, after_step=self._after_step)
         self.record = {"tcp_pose": [], "gripper": [], "qpos": [], "qvel": [], "action": [], "gripper_target": []}
         self._planner = None
         self.plans = collections.Counter()  # kinds of free-move plan (harness.planner.plan_to_pose)
@@ -262,30 +256,13 @@ class ExpertRunner:
         self.record["gripper"].append(control.gripper_openness(self.env))
         self.record["qpos"].append(control.qpos(self.env))
         self.record["qvel"].append(control.qvel(self.env))
-        self.record["gripper_target"].append(self.target_gripper)
+        self.record["gripper_target"].append(self.follower.gripper)
         self.record["action"].append(np.zeros(8) if action is None else action)
 
-    def step_to(self, target_pose: np.ndarray, gripper: float | None = None):
-        if gripper is not None:
-            self.target_gripper = gripper
-        if self.steps >= self.max_steps:
-            raise ExpertFailure("timeout", f"control step budget {self.max_steps} exhausted")
-        action = control.ee_action(self.env, target_pose, self.target_gripper)
-        info = self.env.step(action)[4]
-        self.steps += 1
-        state = control.qpos(self.env)
-        if not np.all(np.isfinite(state)):
-            raise ExpertFailure("sim_unstable", "non-finite robot state")
-        if success_of(info):
-            self.success_once = True
-        self._log_state(np.concatenate([target_pose, [self.target_gripper]]))
+    def _after_step(self, target: np.ndarray) -> None:
+        self._log_state(target)
         if self.on_step is not None:
             self.on_step(self)
-
-    def hold(self, steps: int, pose_: np.ndarray | None = None, gripper: float | None = None):
-        target = self.commanded if pose_ is None else pose_
-        for _ in range(steps):
-            self.step_to(target, gripper)
 
     # -- segments ----------------------------------------------------------------------
     def planner(self):
@@ -340,7 +317,7 @@ class ExpertRunner:
 
     def run_segment(self, seg):
         if isinstance(seg, Grip):
-            self.hold(seg.steps, gripper=seg.openness)
+            self.follower.hold(seg.steps, self.commanded, gripper=seg.openness)
             return
         if isinstance(seg, Plan):
             poses = self.planned_poses(seg.pose, seg.ignore, seg.speed_scale)
@@ -356,16 +333,10 @@ class ExpertRunner:
                 start = p
         else:
             raise TypeError(f"unknown expert segment {seg!r}")
-        gripper = getattr(seg, "gripper", None)
-        for p in poses:
-            self.step_to(p, gripper)
+        self.follower.follow(poses, getattr(seg, "gripper", None))
         self.commanded = poses[-1] if poses else self.commanded
-        # the controller lags its target by a few mm; let it arrive before the next segment
-        for _ in range(MAX_CATCH_UP):
-            if np.linalg.norm(control.tcp_pose(self.env)[:3] - self.commanded[:3]) <= REACH_TOLERANCE:
-                break
-            self.step_to(self.commanded)
-        self.hold(SETTLE_STEPS)
+        self.follower.arrive(self.commanded)
+        self.follower.hold(SETTLE_STEPS, self.commanded)
 
     def run(self) -> ExpertResult:
         t0 = time.perf_counter()
@@ -376,11 +347,11 @@ class ExpertRunner:
             plan: Iterator = self.task.expert()
             for seg in plan:
                 self.run_segment(seg)
-            self.hold(SETTLE_STEPS)
-        except (ExpertFailure, PlanningFailure) as e:
+            self.follower.hold(SETTLE_STEPS, self.commanded)
+        except (ExpertFailure, FollowFailure, PlanningFailure) as e:
             reason, detail = e.reason, e.detail
         success_at_end = bool(self.task.is_success())
-        self.success_once = self.success_once or success_at_end
+        self.success_once = self.follower.success_once or success_at_end
         if reason is None and not self.success_once:
             reason, detail = "not_solved", self.task.failure_detail()
         return ExpertResult(
@@ -388,7 +359,7 @@ class ExpertRunner:
             success_at_end=success_at_end,
             failure_reason=None if self.success_once else reason,
             detail=detail,
-            control_steps=self.steps,
+            control_steps=self.follower.steps,
             seconds=time.perf_counter() - t0,
             trajectory={k: np.asarray(v) for k, v in self.record.items()},
             plans=dict(self.plans),

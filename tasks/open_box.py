@@ -22,7 +22,7 @@ from scipy.spatial.transform import Rotation
 
 from tasks import build, expert
 from tasks.base import RigTask
-from tasks.registry import env_id, register_task
+from tasks.registry import register_task
 
 # Hand approaching the box front (box +x) pitched 40 degrees down (less leaves the lip out
 # of reach for some yaws), fingers closing

@@ -17,7 +17,7 @@ import torch
 
 from tasks import build, expert
 from tasks.base import RigTask
-from tasks.registry import env_id, register_task
+from tasks.registry import register_task
 
 # The hand approaches along fridge +x pitched 20 degrees down (a level approach at this
 # height puts the Panda's wrist joint at its limit), fingers closing along fridge y.

@@ -23,7 +23,7 @@ from scipy.spatial.transform import Rotation
 
 from tasks import build, expert
 from tasks.base import RigTask
-from tasks.registry import env_id, register_task
+from tasks.registry import register_task
 
 # Hand approaching the door (oven +x) pitched 30 degrees down, fingers closing vertically.
 GRASP_ROT = Rotation.from_euler("y", 30, degrees=True) * Rotation.from_matrix(

@@ -34,7 +34,7 @@ from scipy.spatial.transform import Rotation
 
 from tasks import build, expert, rig
 from tasks.base import RigTask
-from tasks.registry import env_id, register_task
+from tasks.registry import register_task
 
 COLOR_NAMES = tuple(build.COLORS)  # variation i -> target colour i
 TOP_DOWN = Rotation.from_euler("x", 180, degrees=True)  # TCP z down, fingers closing along world y
@@ -154,8 +154,6 @@ class PickUpCup(RigTask):
         return bool(self.agent.is_grasping(self.target)[0])
 
     def evaluate(self):
-        if not hasattr(self, "zone"):
-            return {"success": torch.tensor([False])}
         inside = self.in_zone()
         # the contact query only where it decides (it costs more than the physics step)
         return {"success": torch.tensor([not inside and self.grasped()]), "in_start_zone": torch.tensor([inside])}

@@ -28,7 +28,7 @@ from scipy.spatial.transform import Rotation
 
 from tasks import build, expert
 from tasks.base import RigTask
-from tasks.registry import env_id, register_task
+from tasks.registry import register_task
 
 COLOR_NAMES = tuple(build.COLORS)[:18]  # variation i -> cap colour i
 TOP_DOWN = Rotation.from_euler("x", 180, degrees=True)  # TCP z pointing down
@@ -101,8 +101,6 @@ class PushButton(RigTask):
         return -float(self.slide.qpos[0])
 
     def evaluate(self):
-        if not hasattr(self, "frame"):
-            return {"success": torch.tensor([False])}
         d = self.pressed()
         return {"success": torch.tensor([d > self.SUCCESS_PRESS]), "pressed": torch.tensor([d])}
 

@@ -20,7 +20,7 @@ from scipy.spatial.transform import Rotation
 from harness.planner import reach_margin
 from tasks import build, expert
 from tasks.base import RigTask
-from tasks.registry import env_id, register_task
+from tasks.registry import register_task
 
 # Front approach pitched 30 degrees down, fingers closing across the book's thickness (y).
 FRONT_GRASP = build.front_grasp(np.deg2rad(30.0))
@@ -88,8 +88,6 @@ class PutBooksOnBookshelf(RigTask):
         return bool(0.0 < x < self.SHELF_D and abs(y) < self.SHELF_W / 2 and self.TOP_FLOOR < z < self.TOP_CEIL)
 
     def evaluate(self):
-        if not hasattr(self, "frame"):
-            return {"success": torch.tensor([False])}
         ok = all(self.on_top_shelf(i) for i in range(self.n_books))
         return {"success": torch.tensor([ok])}
 

@@ -24,7 +24,7 @@ from scipy.spatial.transform import Rotation
 from harness.planner import reach_margin
 from tasks import build, expert
 from tasks.base import RigTask
-from tasks.registry import env_id, register_task
+from tasks.registry import register_task
 
 # Front approach pitched 35 degrees down (a flatter hand cannot reach this low), fingers closing horizontally (frame y).
 # Columns: the hand's x, y, z in the cabinet frame.
@@ -136,8 +136,6 @@ class PutCupInCabinet(RigTask):
         return float(self.door_joints[side].qpos[0])
 
     def evaluate(self):
-        if not hasattr(self, "frame"):
-            return {"success": torch.tensor([False])}
         x, y, z = self._cup_local()
         sign = 1.0 if self.side == "left" else -1.0
         inside = (self.BOARD <= x <= self.DEPTH - self.BOARD) and (self.BOARD / 2 < sign * y < self.WIDTH / 2 - self.BOARD) \

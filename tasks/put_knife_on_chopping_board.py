@@ -38,7 +38,7 @@ from scipy.spatial.transform import Rotation
 from harness.planner import reach_margin
 from tasks import build, expert
 from tasks.base import RigTask
-from tasks.registry import env_id, register_task
+from tasks.registry import register_task
 
 TILT = np.deg2rad(5.0)
 # The block leans its top away from the robot: a turn about the frame's y.
@@ -156,8 +156,6 @@ class PutKnifeOnChoppingBoard(RigTask):
         return centre, np.min(lows, axis=0), np.max(highs, axis=0)
 
     def evaluate(self):
-        if not hasattr(self, "frame"):
-            return {"success": torch.tensor([False])}
         centre, low, high = self.knife_box()
         board_top = 2 * self.BOARD_HALF[2]
         over = bool(np.all(np.abs(centre[:2] - self.board_local[:2]) <= self.ZONE_HALF))

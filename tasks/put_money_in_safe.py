@@ -27,7 +27,7 @@ import torch
 
 from tasks import build, expert, safe
 from tasks.base import RigTask
-from tasks.registry import env_id, register_task
+from tasks.registry import register_task
 
 
 @register_task
@@ -72,8 +72,6 @@ class PutMoneyInSafe(RigTask):
         return np.asarray(safe.local_pose(self.frame, self.money).p, dtype=float)
 
     def evaluate(self):
-        if not hasattr(self, "frame"):
-            return {"success": torch.tensor([False])}
         inside = safe.in_shelf_zone(self._money_local(), self.shelf)
         # the contact query only where it decides (it costs more than the physics step)
         return {"success": torch.tensor([bool(inside) and not bool(self.agent.is_grasping(self.money)[0])])}

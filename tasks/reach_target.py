@@ -30,7 +30,7 @@ from scipy.spatial.transform import Rotation
 from harness.planner import reach_margin
 from tasks import build, expert
 from tasks.base import RigTask
-from tasks.registry import env_id, register_task
+from tasks.registry import register_task
 
 COLOR_NAMES = tuple(build.COLORS)  # variation i -> target colour i
 TOP_DOWN = Rotation.from_euler("x", 180, degrees=True)  # TCP z pointing down
@@ -105,8 +105,6 @@ class ReachTarget(RigTask):
         return self.tcp_pose()[:3] - self.target_position()
 
     def evaluate(self):
-        if not hasattr(self, "color_name"):
-            return {"success": torch.tensor([False])}
         d = self._offset()
         horizontal = float(np.linalg.norm(d[:2]))
         ok = horizontal <= self.SUCCESS_RADIUS and abs(d[2]) <= self.SUCCESS_HALF_HEIGHT

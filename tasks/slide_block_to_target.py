@@ -25,7 +25,7 @@ from scipy.spatial.transform import Rotation
 
 from tasks import build, expert
 from tasks.base import RigTask
-from tasks.registry import env_id, register_task
+from tasks.registry import register_task
 
 TOP_DOWN = Rotation.from_euler("x", 180, degrees=True)  # TCP z down, fingers opening along the frame's y
 
@@ -105,8 +105,6 @@ class SlideBlockToTarget(RigTask):
         return world[:3], Rotation.from_quat([world[4], world[5], world[6], world[3]])
 
     def evaluate(self):
-        if not hasattr(self, "frame"):
-            return {"success": torch.tensor([False])}
         p, r = self._block_pose()
         c, rc = self._success_box()
         ok = boxes_overlap(p, r, np.full(3, self.BLOCK_HALF), c, rc, np.full(3, self.SUCCESS_HALF))

@@ -40,7 +40,7 @@ from scipy.spatial.transform import Rotation
 
 from tasks import build, expert
 from tasks.base import RigTask
-from tasks.registry import env_id, register_task
+from tasks.registry import register_task
 
 # Side grasp of the upright neck, approaching along rack +x (away from the robot) pitched
 # 60 degrees down (flatter hands need the Panda's wrist near its limit this close to the
@@ -156,8 +156,6 @@ class StackWine(RigTask):
         return centre - rest, angle
 
     def evaluate(self):
-        if not hasattr(self, "frame"):
-            return {"success": torch.tensor([False])}
         off, angle = self._offsets()
         inside = bool(np.all(np.abs(off) <= self.SUCCESS_HALF))
         return {"success": torch.tensor([inside and angle <= self.SUCCESS_ANGLE])}

@@ -20,7 +20,7 @@ from scipy.spatial.transform import Rotation
 from harness.planner import reach_margin
 from tasks import build, expert
 from tasks.base import RigTask
-from tasks.registry import env_id, register_task
+from tasks.registry import register_task
 
 PITCH = np.deg2rad(30.0)
 # Front approach pitched down, fingers closing along frame y on the frame's side bar.
@@ -102,8 +102,6 @@ class TakeFrameOffHanger(RigTask):
         return np.asarray((self.frame.inv() * sapien.Pose(p=p.p[0].cpu().numpy(), q=p.q[0].cpu().numpy())).p, dtype=float)
 
     def evaluate(self):
-        if not hasattr(self, "frame"):
-            return {"success": torch.tensor([False])}
         c = self._frame_local()
         in_square = np.all(np.abs(c[:2] - self.target_local[:2]) <= self.TARGET_HALF)
         lying = c[2] < self.LYING_Z

@@ -24,7 +24,7 @@ import torch
 
 from tasks import build, expert, safe
 from tasks.base import RigTask
-from tasks.registry import env_id, register_task
+from tasks.registry import register_task
 
 ZONE_RGB = (0.55, 0.62, 0.85)  # pale blue: apart from the notes' green
 
@@ -82,8 +82,6 @@ class TakeMoneyOutSafe(RigTask):
         return bool(d[0] <= self.ZONE_HALF[0] and d[1] <= self.ZONE_HALF[1] and c[2] < self.ON_TABLE_Z)
 
     def evaluate(self):
-        if not hasattr(self, "frame"):
-            return {"success": torch.tensor([False])}
         # the contact query only where it decides (it costs more than the physics step)
         ok = bool(self._in_zone(self._stack_local())) and not bool(self.agent.is_grasping(self.stacks[self.shelf])[0])
         return {"success": torch.tensor([ok])}

@@ -19,7 +19,7 @@ from scipy.spatial.transform import Rotation
 
 from tasks import build, expert
 from tasks.base import RigTask
-from tasks.registry import env_id, register_task
+from tasks.registry import register_task
 
 LID_GRASP = Rotation.from_euler("y", 40, degrees=True) * Rotation.from_matrix([[0.0, 0.0, 1.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
 TOP_DOWN = Rotation.from_euler("x", 180, degrees=True)  # fingers closing along world y
@@ -102,8 +102,6 @@ class TakeShoesOutOfBox(RigTask):
         return bool(not in_footprint and z < self.ON_TABLE_Z and not self.agent.is_grasping(self.shoes[i])[0])
 
     def evaluate(self):
-        if not hasattr(self, "frame"):
-            return {"success": torch.tensor([False])}
         return {"success": torch.tensor([all(self.shoe_out(i) for i in range(2))])}
 
     def failure_detail(self) -> str:

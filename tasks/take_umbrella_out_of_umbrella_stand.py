@@ -28,7 +28,7 @@ from scipy.spatial.transform import Rotation
 
 from tasks import build, expert
 from tasks.base import RigTask
-from tasks.registry import env_id, register_task
+from tasks.registry import register_task
 
 # Top-down hand (TCP z pointing down), fingers closing along the stand's y.
 TOP_DOWN = Rotation.from_euler("x", np.pi)
@@ -114,8 +114,6 @@ class TakeUmbrellaOutOfUmbrellaStand(RigTask):
         return np.min(lows, axis=0), np.max(highs, axis=0)
 
     def evaluate(self):
-        if not hasattr(self, "frame"):
-            return {"success": torch.tensor([False])}
         low, high = self.umbrella_box()
         v_low = np.array([-self.VOLUME_HALF[0], -self.VOLUME_HALF[1], self.VOLUME_Z - self.VOLUME_HALF[2]])
         v_high = np.array([self.VOLUME_HALF[0], self.VOLUME_HALF[1], self.VOLUME_Z + self.VOLUME_HALF[2]])

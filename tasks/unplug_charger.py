@@ -18,7 +18,7 @@ from scipy.spatial.transform import Rotation
 
 from tasks import build, expert
 from tasks.base import RigTask
-from tasks.registry import env_id, register_task
+from tasks.registry import register_task
 
 # From the front, pitched 45 degrees down, fingers closing on the body's sides (socket y);
 # a top-down hand would hit the wall. Columns: the hand's x, y, z in the socket frame. The
@@ -103,8 +103,6 @@ class UnplugCharger(RigTask):
         return np.asarray((self.frame.inv() * world).p, dtype=float)
 
     def evaluate(self):
-        if not hasattr(self, "frame"):
-            return {"success": torch.tensor([False])}
         local = self._charger_in_socket_frame()
         target = np.array([-self.BODY_HALF[0] - self.SUCCESS_OFFSET, 0.0, 0.0])
         inside = bool(np.all(np.abs(local - target) <= self.SUCCESS_HALF))

@@ -15,7 +15,7 @@ from scipy.spatial.transform import Rotation
 
 from tasks import build, expert
 from tasks.base import RigTask
-from tasks.registry import env_id, register_task
+from tasks.registry import register_task
 
 TOP_DOWN = Rotation.from_euler("x", 180, degrees=True)  # TCP pointing down, fingers closing along world y
 
@@ -83,14 +83,13 @@ class WipeDesk(RigTask):
             self.spots[i].set_pose(sapien.Pose(p=[*self.spot_xy[i], self.HIDDEN_Z]))
         self.wiped |= under
 
+    def _after_control_step(self):
+        """A spot is wiped (and hidden) once the sponge's bottom passes over it: updated after
+        every control step, before ManiSkill's `evaluate()`, which only reads it."""
+        self._update_wiped()
+
     def evaluate(self):
-        if hasattr(self, "wiped"):
-            self._update_wiped()
-            success = bool(self.wiped.all())
-            n = int(self.wiped.sum())
-        else:
-            success, n = False, 0
-        return {"success": torch.tensor([success]), "spots_wiped": torch.tensor([n])}
+        return {"success": torch.tensor([bool(self.wiped.all())]), "spots_wiped": torch.tensor([int(self.wiped.sum())])}
 
     def failure_detail(self) -> str:
         return f"{int(self.wiped.sum())}/{self.N_SPOTS} spots wiped"

@@ -94,6 +94,30 @@ class Still(Raising):
         return MacroAction(keypose=p, segment=np.repeat(p[None], 50, axis=0))
 
 
+def test_the_pose_follower_counts_steps_against_its_budget_and_arrives_within_tolerance(env):
+    from harness import control
+    from harness.follower import MAX_CATCH_UP, REACH_TOLERANCE, FollowFailure, PoseFollower
+
+    env.reset(seed=key().seed, options={"variation": 0})
+    seen = []
+    f = PoseFollower(env, control_budget=60, after_step=seen.append)
+    start = control.tcp_pose(env)
+    goal = start.copy()
+    goal[2] += 0.05
+    poses = [np.concatenate([start[:3] + (goal[:3] - start[:3]) * (i + 1) / 10, start[3:]]) for i in range(10)]
+    f.follow(poses, gripper=1.0)
+    assert f.steps == 10 and len(seen) == 10 and all(t[7] == 1.0 for t in seen)
+    assert np.allclose(seen[-1][:7], goal)
+    f.arrive(goal)
+    assert f.steps <= 10 + MAX_CATCH_UP
+    assert f.distance(goal) <= REACH_TOLERANCE or f.steps == 10 + MAX_CATCH_UP
+    f.hold(3, goal)  # the gripper keeps its commanded openness
+    assert f.gripper == 1.0 and seen[-1][7] == 1.0
+    with pytest.raises(FollowFailure) as e:
+        f.hold(100, goal)
+    assert e.value.reason == "timeout" and f.steps == 60 and "budget 60" in e.value.detail
+
+
 def test_failures_are_recorded_with_their_reason(env, monkeypatch):
     r = Executor(env, Raising()).run(key())
     assert r.failure_reason == "policy_error" and "fell over" in r.failure_detail and not r.success_once
@@ -266,7 +290,7 @@ def test_ray_backend_runs_the_same_jobs_and_merges_shards(tmp_path):
 def test_time_left_after_a_restart_counts_finished_jobs_as_reruns_and_the_rest_at_measured_times(tmp_path):
     """The progress display's estimate: a sweep restarted after kill -9 must not read the
     quick reruns of finished jobs as the pace of the whole sweep."""
-    from harness import sweep
+    from harness import sweep, sweep_log
 
     spec = tmp_path / "s.toml"
     spec.write_text(f'name = "eta"\npreset = "smoke"\ntasks = ["close_door", "open_box"]\n'
@@ -287,9 +311,9 @@ def test_time_left_after_a_restart_counts_finished_jobs_as_reruns_and_the_rest_a
         {"job": names[4], "ok": False, "error": "RuntimeError: boom"},
     ]
     log.write_text("\n".join(json.dumps(x) for x in lines) + '\n{"job": "eval open_b')  # a line cut by the kill
-    clock = sweep.TimeLeft(log, jobs)
+    clock = sweep_log.TimeLeft(log, jobs)
     # four finished jobs rerun at the default no-op time; open_box's four at close_door's times
-    assert clock.seconds_left(jobs, {}, slots=1) == pytest.approx(4 * sweep.TimeLeft.NOOP_SECONDS + 40 + 100 + 80 + 20)
+    assert clock.seconds_left(jobs, {}, slots=1) == pytest.approx(4 * sweep_log.TimeLeft.NOOP_SECONDS + 40 + 100 + 80 + 20)
     assert clock.seconds_left(jobs, {}, slots=2) == pytest.approx((4 * 5.0 + 240) / 2)
     clock.finished(names[0], {"recorded": 2, "newly_recorded": 0, "expert_failures": 0, "seconds": 1.0})  # a no-op rerun
     clock.finished(names[2], {"episodes_run": 0, "already_stored": 4, "seconds": 3.0})
@@ -297,13 +321,13 @@ def test_time_left_after_a_restart_counts_finished_jobs_as_reruns_and_the_rest_a
     clock.finished(names[6], {"episodes_run": 4, "already_stored": 0, "seconds": 120.0})
     assert clock.seconds_left(jobs[5:], {}, slots=1) == pytest.approx(100 + (80 + 120) / 2 + 20)
     assert clock.seconds_left(jobs[1:2], {}, slots=1) == pytest.approx(2.0)  # median of the no-ops 1 and 3
-    assert sweep.TimeLeft(tmp_path / "missing.log", jobs).seconds_left(jobs, {}, 2) is None  # nothing measured yet
+    assert sweep_log.TimeLeft(tmp_path / "missing.log", jobs).seconds_left(jobs, {}, 2) is None  # nothing measured yet
 
 
 def test_wall_time_of_a_resumed_sweep_sums_its_runs_to_their_last_finished_jobs(tmp_path):
-    from harness import sweep
+    from harness import sweep_log
 
-    (tmp_path / sweep.RUNS_LOG).write_text("\n".join(json.dumps(x) for x in [
+    (tmp_path / sweep_log.RUNS_LOG).write_text("\n".join(json.dumps(x) for x in [
         {"started": 1000.0, "commit": "aaa", "jobs": 3},
         {"started": 5000.0, "commit": "bbb", "jobs": 3},  # the first run was killed at some point after 1900
         {"started": 9000.0, "commit": "bbb", "jobs": 3},  # a rerun that finds everything done
@@ -314,11 +338,11 @@ def test_wall_time_of_a_resumed_sweep_sums_its_runs_to_their_last_finished_jobs(
         {"job": "eval a x seed0 default", "ok": True, "seconds": 3600.0, "at": 8600.0},
         {"job": "eval a x seed0 default", "ok": True, "seconds": 2.0, "at": 9002.0},
     ]) + "\n" + '{"job": "ev')
-    w = sweep.wall_time(tmp_path)
+    w = sweep_log.wall_time(tmp_path)
     assert w == {"seconds": 900.0 + 3600.0 + 2.0, "runs": 3, "commits": ["aaa", "bbb"]}
-    assert sweep.format_wall(w) == "1 h 15 min over 3 runs of the resumed sweep, each to its last finished job; runs at commits aaa, bbb"
-    assert sweep.format_wall({"seconds": 75.0, "runs": 1, "commits": ["aaa"]}) == "1 min 15 s"
-    assert sweep.wall_time(tmp_path / "nothing") is None
+    assert sweep_log.format_wall(w) == "1 h 15 min over 3 runs of the resumed sweep, each to its last finished job; runs at commits aaa, bbb"
+    assert sweep_log.format_wall({"seconds": 75.0, "runs": 1, "commits": ["aaa"]}) == "1 min 15 s"
+    assert sweep_log.wall_time(tmp_path / "nothing") is None
 
 
 def test_a_job_that_starts_alone_gets_every_core_and_parallel_jobs_one_share_each():
