@@ -32,7 +32,7 @@ from pathlib import Path
 
 from harness import results as store
 from harness.methods import METHOD_ORDER
-from harness.report import mcnemar_exact
+from harness.stats import mcnemar_exact
 from harness.stats import wilson_interval
 
 EPISODE = ("variation", "episode_index", "seed")  # within a task and camera setting: the same initial state

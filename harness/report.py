@@ -16,31 +16,13 @@ from __future__ import annotations
 
 import itertools
 import json
-import math
 import sys
 from pathlib import Path
 
 from harness import results as store
 from harness.methods import METHOD_ORDER, in_table_order
-from harness.stats import wilson_interval
+from harness.stats import mcnemar_exact, paired_difference, wilson_interval
 
-
-
-def mcnemar_exact(b: int, c: int) -> float:
-    """Two-sided exact McNemar p-value from the discordant counts b and c."""
-    from scipy.stats import binomtest
-
-    n = b + c
-    return 1.0 if n == 0 else float(binomtest(b, n, 0.5).pvalue)
-
-
-def paired_difference(b: int, c: int, n: int) -> tuple[float, float, float]:
-    """Difference of paired success rates (b - c) / n with a 95% Wald interval."""
-    if n == 0:
-        return 0.0, -1.0, 1.0
-    d = (b - c) / n
-    se = math.sqrt(max((b + c) - (b - c) ** 2 / n, 0.0)) / n
-    return d, max(-1.0, d - 1.96 * se), min(1.0, d + 1.96 * se)
 
 
 def per_task(df):
@@ -354,7 +336,7 @@ def build(results_path: str, out_dir: str, title: str, label: str | None = None,
     out.mkdir(parents=True, exist_ok=True)
     meta_path = Path(results_path).with_name("ablation.json")
     if wall is None:
-        from harness.sweep import format_wall, wall_time
+        from harness.sweep_log import format_wall, wall_time
 
         w = wall_time(Path(results_path).parent)
         wall = format_wall(w) if w else None

@@ -54,7 +54,6 @@ import dataclasses
 import json
 import multiprocessing as mp
 import os
-import statistics
 import sys
 import time
 import tomllib
@@ -62,6 +61,7 @@ import traceback
 from pathlib import Path
 
 from harness.methods import LEARNED_METHODS, METHOD_ORDER, PRESETS
+from harness.sweep_log import RUNS_LOG, TimeLeft
 from harness.results import arm_label
 
 CAMERAS = ("default", "perturbed")
@@ -141,7 +141,7 @@ class Spec:
             raise ValueError(f"{path}: episodes and workers must be positive, demos >= 0")
         import chained_policy as cp
 
-        from harness.policy_cli import apply_override
+        from harness.training import apply_override
         from tasks.expert import Perturbation
 
         learned = [m for m in spec.methods if m != "expert"]
@@ -275,7 +275,7 @@ class Ablation:
         if ab.factor not in INFERENCE_FACTORS:
             import chained_policy as cp
 
-            from harness.policy_cli import apply_override
+            from harness.training import apply_override
 
             cfg = cp.default_config(base.preset, ab.method)
             for v in ab.values:
@@ -329,140 +329,6 @@ def plan_ablation(ab: Ablation) -> list[Job]:
     return jobs
 
 
-def cost_class(job: Job) -> tuple:
-    """Jobs whose durations are alike: demos; training of one method; evaluation of one
-    method under one camera setting."""
-    if job.kind == "demos":
-        return ("demos",)
-    if job.kind == "train":
-        return ("train", job.args["method"])
-    return ("eval", job.args.get("arm") or job.args["method"], bool(job.args["camera_perturb"]))
-
-
-def full_job_seconds(job: Job, info: dict) -> float | None:
-    """What `job` would take from scratch, from one finished run of it (`info` as in
-    sweep.log), or None when that run did no work (everything was already done) or
-    failed."""
-    s = info.get("seconds")
-    if s is None or "error" in info:
-        return None
-    if job.kind == "train":
-        new = info["steps_done"] - info["resumed_from"]
-        return s * info["steps_done"] / new if new > 0 else None
-    if job.kind == "eval":
-        run_ = info["episodes_run"]
-        return s * (run_ + info["already_stored"]) / run_ if run_ > 0 else None
-    new = info.get("newly_recorded", 0)
-    return s * info["recorded"] / new if new > 0 else None
-
-
-class TimeLeft:
-    """Time left in a sweep, right after a restart too: each job not yet finished is costed
-    at the median from-scratch time of its cost class over this sweep's log (earlier runs
-    included), and a job an earlier run finished at the median time of such no-op reruns;
-    the sum is shared over the workers. Medians, so that a job that spanned a paused or
-    contended stretch does not set the estimate."""
-
-    NOOP_SECONDS = 5.0  # a rerun that finds a job done (load, check, return), until one is measured
-
-    def __init__(self, log_path: str | Path, jobs: list[Job]):
-        self.by_name = {j.name: j for j in jobs}
-        self.samples: dict[tuple, list[float]] = {}
-        self.noop: list[float] = []
-        self.done_before: set[str] = set()
-        self.t_start: dict[str, float] = {}
-        if Path(log_path).exists():
-            for line in Path(log_path).read_text().splitlines():
-                try:
-                    entry = json.loads(line)
-                except json.JSONDecodeError:
-                    continue  # a line cut by a kill
-                if entry.get("ok") and entry.get("job") in self.by_name:
-                    self.done_before.add(entry["job"])
-                    self.finished(entry["job"], entry)
-
-    def started(self, name: str) -> None:
-        self.t_start[name] = time.perf_counter()
-
-    def finished(self, name: str, info: dict) -> None:
-        job = self.by_name[name]
-        if job.kind == "demos" and "newly_recorded" not in info:
-            return  # a log line from before demos said what they recorded: neither kind of sample
-        full = full_job_seconds(job, info)
-        if full is not None:
-            self.samples.setdefault(cost_class(job), []).append(full)
-        elif "seconds" in info and "error" not in info:
-            self.noop.append(info["seconds"])
-
-    def seconds_left(self, remaining: list[Job], running: dict, slots: int) -> float | None:
-        """Estimated seconds until the `remaining` jobs (the running ones among them) are
-        done, or None while no job's time has been measured."""
-        if not self.samples:
-            return None
-        median = statistics.median
-        by_kind: dict[str, list[float]] = {}
-        for cls, xs in self.samples.items():
-            by_kind.setdefault(cls[0], []).extend(xs)
-        overall = median([x for xs in self.samples.values() for x in xs])
-        noop = median(self.noop) if self.noop else self.NOOP_SECONDS
-        total = 0.0
-        for j in remaining:
-            if j.name in self.done_before:
-                cost = noop
-            else:
-                xs = self.samples.get(cost_class(j)) or by_kind.get(j.kind)
-                cost = median(xs) if xs else overall
-            if j.name in running and j.name in self.t_start:
-                cost = max(0.0, cost - (time.perf_counter() - self.t_start[j.name]))
-            total += cost
-        return total / max(1, slots)
-
-RUNS_LOG = "sweep_runs.jsonl"
-
-
-def wall_time(out: str | Path) -> dict | None:
-    """The wall time a sweep has taken over all its runs (a killed and resumed sweep has
-    several): each run counts from its start to the last job it finished, so the time a
-    killed run spent on unfinished work is not counted, and stretches between runs are not
-    either. None when the folder has no record of its runs (sweeps from before it kept one)."""
-    out = Path(out)
-    if not (out / RUNS_LOG).exists():
-        return None
-    starts, commits = [], []
-    for line in (out / RUNS_LOG).read_text().splitlines():
-        try:
-            entry = json.loads(line)
-        except json.JSONDecodeError:
-            continue
-        starts.append(entry["started"])
-        commits.append(entry.get("commit"))
-    ends = []
-    if (out / "sweep.log").exists():
-        for line in (out / "sweep.log").read_text().splitlines():
-            try:
-                at = json.loads(line).get("at")
-            except json.JSONDecodeError:
-                continue
-            if at is not None:
-                ends.append(at)
-    order = sorted(range(len(starts)), key=lambda i: starts[i])
-    total = 0.0
-    for k, i in enumerate(order):
-        nxt = starts[order[k + 1]] if k + 1 < len(order) else float("inf")
-        mine = [a for a in ends if starts[i] <= a < nxt]
-        total += max(mine) - starts[i] if mine else 0.0
-    return {"seconds": round(total, 1), "runs": len(starts), "commits": sorted({c for c in commits if c})}
-
-
-def format_wall(w: dict) -> str:
-    s = int(round(w["seconds"]))
-    text = f"{s // 3600} h {s % 3600 // 60} min" if s >= 3600 else f"{s // 60} min {s % 60} s"
-    if w["runs"] > 1:
-        text += f" over {w['runs']} runs of the resumed sweep, each to its last finished job"
-    if len(w["commits"]) > 1:
-        text += f"; runs at commits {', '.join(w['commits'])}"
-    return text
-
 def run_job(job: Job) -> dict:
     """Run one job in this process; returns what it did. Idempotent."""
     t0 = time.perf_counter()
@@ -491,25 +357,25 @@ def run_job(job: Job) -> dict:
         if a["steps"]:
             cfg["training"]["steps"] = a["steps"]
         if a.get("overrides"):
-            from harness.policy_cli import apply_override
+            from harness.training import apply_override
 
             for key, value in a["overrides"].items():
                 apply_override(cfg, f"{key}={json.dumps(value)}")
         summary = cp.train(cfg, [a["demos"]], a["out"], commit=git_commit(), init_from=a["init_from"])
         info = {"steps_done": summary["steps_done"], "resumed_from": summary["resumed_from"]}
     elif job.kind == "eval":
-        from harness import eval_cli
+        from harness import episodes
 
-        policy = eval_cli.make_policy(a["method"], a["checkpoint"], **a.get("inference", {}))
+        policy = episodes.make_policy(a["method"], a["checkpoint"], **a.get("inference", {}))
         if a.get("arm"):
             policy.method = a["arm"]  # an ablation arm: its own label in the results store
         camera = "perturbed" if a["camera_perturb"] else "default"
-        keys = eval_cli.episode_keys(a["task"], a["episodes"], a["seed_start"])
-        todo = eval_cli.pending_keys(a["results"], a["task"], policy.method, policy.checkpoint_hash, camera, keys)
+        keys = episodes.episode_keys(a["task"], a["episodes"], a["seed_start"])
+        todo = episodes.pending_keys(a["results"], a["task"], policy.method, policy.checkpoint_hash, camera, keys)
         if a.get("also_done"):  # a Ray shard: episodes already in the sweep's own store are done too
-            todo = eval_cli.pending_keys(a["also_done"], a["task"], policy.method, policy.checkpoint_hash, camera, todo)
+            todo = episodes.pending_keys(a["also_done"], a["task"], policy.method, policy.checkpoint_hash, camera, todo)
         if todo:
-            eval_cli.run_keys(a["task"], policy, a["checkpoint"], todo, a["camera_perturb"], a["results"], None,
+            episodes.run_keys(a["task"], policy, a["checkpoint"], todo, a["camera_perturb"], a["results"], None,
                               macro_budget=a.get("macro_budget"))
         info = {"episodes_run": len(todo), "already_stored": len(keys) - len(todo)}
     else:

@@ -53,7 +53,7 @@ print(json.dumps({"module": cp.__file__, "steps": args["steps"], "seconds": seco
 def bench_demos(task: str, demos: list[str] | None, episodes: int = 2) -> list[str]:
     """The demo folders to train on: the given ones, demos/TASK, or a few recorded now."""
     if demos:
-        from harness.policy_cli import demo_folders
+        from harness.training import demo_folders
 
         return [str(f) for f in demo_folders(task, demos)]
     default = Path("demos") / task
@@ -71,7 +71,7 @@ def bench_demos(task: str, demos: list[str] | None, episodes: int = 2) -> list[s
 def config_for(preset: str, method: str, batch_size: int | None, overrides: dict) -> dict:
     import chained_policy as cp
 
-    from harness.policy_cli import apply_override
+    from harness.training import apply_override
 
     cfg = cp.default_config(preset, method)
     if batch_size is not None:
@@ -125,8 +125,8 @@ def main(args) -> int:
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    except SystemExit as e:  # demo_folders: its message says what to record
-        print(e, file=sys.stderr)
+    except FileNotFoundError as e:  # demo_folders: its message says what to record
+        print(f"error: {e}", file=sys.stderr)
         return 2
     try:
         r = cp.bench_train(cfg, demos, steps=args.steps, warmup=args.warmup, split_steps=args.split_steps, threads=args.threads)

@@ -21,7 +21,7 @@ def test_wilson_rejects_bad_counts():
 def test_mcnemar_exact_matches_hand_computation():
     from math import comb
 
-    from harness.report import mcnemar_exact, paired_difference
+    from harness.stats import mcnemar_exact, paired_difference
 
     # b = 1, c = 7: p = 2 * P(X <= 1), X ~ Binomial(8, 1/2) = 2 * (1 + 8) / 256
     assert mcnemar_exact(1, 7) == pytest.approx(2 * (comb(8, 0) + comb(8, 1)) / 2**8)
