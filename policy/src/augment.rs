@@ -44,7 +44,7 @@ pub fn draw_crops(rng: &mut Rng, n: usize, [lo, hi]: [f64; 2]) -> Vec<Crop> {
 /// Views cropped and rescaled: images (N, H, W, 3) uint8, depth (N, H, W) metres (0 = no
 /// return), intrinsics (N, 3, 3), one `Crop` per view. Returns the same three, changed.
 ///
-/// With pixel centres at u + 0.5 (as `act3d::unproject` and grid sampling without aligned
+/// With pixel centres at u + 0.5 (as `lifting::unproject` and grid sampling without aligned
 /// corners), output pixel coordinate c samples the input at s c + (1 - s + t) W / 2, so the
 /// new intrinsics are A K with A = [[1/s, 0, -(1 - s + tx) W / 2s], [0, 1/s, -(1 - s + ty) H / 2s], [0, 0, 1]].
 pub fn crop_views(images: &Tensor, depth: &Tensor, intrinsics: &Tensor, crops: &[Crop]) -> (Tensor, Tensor, Tensor) {
@@ -148,7 +148,7 @@ pub fn retarget_segments(segments: &Tensor, starts: Option<&Tensor>, ends: Optio
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::act3d::unproject;
+    use crate::lifting::unproject;
 
     fn intrinsics(n: i64, f: f64, cx: f64, cy: f64) -> Tensor {
         Tensor::from_slice(&[f as f32, 0.0, cx as f32, 0.0, f as f32, cy as f32, 0.0, 0.0, 1.0]).view([1, 3, 3]).repeat([n, 1, 1])

@@ -13,7 +13,7 @@ use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
 
-use crate::act3d::Workspace;
+use crate::workspace::Workspace;
 use crate::config::Config;
 use crate::error::PolicyError;
 

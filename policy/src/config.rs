@@ -6,9 +6,66 @@ use serde::{Deserialize, Serialize};
 
 use crate::diffusion::{BetaSchedule, PredictionType};
 
-/// The methods of MODEL.md, "The baselines". Only the keypose head exists so far.
-pub const METHODS: [&str; 4] = ["chained_diffuser", "act3d_planner", "act3d_regression", "openloop_diffusion"];
-pub const PRESETS: [&str; 3] = ["smoke", "cpu", "paper"];
+/// Declares a closed set of names (serialised as the snake_case strings): the type, its
+/// `ALL` list, `as_str`, `Display` and a `FromStr` whose error lists every name.
+macro_rules! named_enum {
+    ($(#[$doc:meta])* $name:ident, $what:literal, $plural:literal, { $($variant:ident => $text:literal),+ $(,)? }) => {
+        $(#[$doc])*
+        #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+        #[serde(rename_all = "snake_case")]
+        pub enum $name {
+            $($variant),+
+        }
+
+        impl $name {
+            pub const ALL: &'static [$name] = &[$($name::$variant),+];
+
+            pub fn as_str(self) -> &'static str {
+                match self {
+                    $($name::$variant => $text),+
+                }
+            }
+        }
+
+        impl std::fmt::Display for $name {
+            fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+                f.write_str(self.as_str())
+            }
+        }
+
+        impl std::str::FromStr for $name {
+            type Err = ConfigError;
+
+            fn from_str(text: &str) -> Result<Self, ConfigError> {
+                $name::ALL.iter().copied().find(|m| m.as_str() == text).ok_or_else(|| {
+                    let names: Vec<&str> = $name::ALL.iter().map(|m| m.as_str()).collect();
+                    ConfigError(format!("unknown {} '{text}'; {}: {}", $what, $plural, names.join(", ")))
+                })
+            }
+        }
+    };
+}
+
+named_enum!(
+    /// The methods of MODEL.md, "The baselines": the one source of their names (Python reads
+    /// `chained_policy.METHODS`).
+    Method, "method", "methods", {
+        ChainedDiffuser => "chained_diffuser",
+        Act3dPlanner => "act3d_planner",
+        Act3dRegression => "act3d_regression",
+        OpenloopDiffusion => "openloop_diffusion",
+    }
+);
+
+named_enum!(
+    /// The config presets: `smoke` (tests and pipeline checks), `cpu` (the default benchmark on
+    /// a 2-core machine), `paper` (the paper's scale).
+    Preset, "preset", "presets", {
+        Smoke => "smoke",
+        Cpu => "cpu",
+        Paper => "paper",
+    }
+);
 
 /// Upper bounds of the sizes a config (or a caller) can set: far above every preset (the
 /// paper's is 10 000 ghost points, 256 pixels, 100 denoising steps), low enough that no
@@ -137,12 +194,12 @@ pub enum Sampler {
 }
 
 impl DiffuserConfig {
-    fn preset(preset: &str) -> DiffuserConfig {
+    fn preset(preset: Preset) -> DiffuserConfig {
         let (f, heads, layers, keypose_steps) = match preset {
-            "smoke" => (24, 2, 1, 10),
-            "cpu" => (48, 4, 2, 1500),
+            Preset::Smoke => (24, 2, 1, 10),
+            Preset::Cpu => (48, 4, 2, 1500),
             // The paper's F = 120 with 8 heads gives odd 15-channel heads: 6 heads of 20.
-            _ => (120, 6, 4, 100_000),
+            Preset::Paper => (120, 6, 4, 100_000),
         };
         DiffuserConfig {
             segment_length: 50,
@@ -154,7 +211,7 @@ impl DiffuserConfig {
             position_schedule: BetaSchedule::ScaledLinear,
             rotation_schedule: BetaSchedule::SquaredcosCapV2,
             clip_sample: true,
-            inpaint_endpoints: preset != "paper",
+            inpaint_endpoints: preset != Preset::Paper,
             keypose_steps,
             diffusion_weight: 1.0,
             gripper_weight: 0.1,
@@ -252,8 +309,8 @@ impl AugmentConfig {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct Config {
-    pub method: String,
-    pub preset: String,
+    pub method: Method,
+    pub preset: Preset,
     /// Camera names, in the order the policy reads them (paper: left_shoulder,
     /// right_shoulder, wrist).
     pub cameras: Vec<String>,
@@ -291,136 +348,78 @@ fn coarse_stride_8() -> i64 {
 }
 
 impl Config {
-    /// The defaults of a preset for a method.
+    /// The defaults of a preset for a method: the `cpu` preset, and what `smoke` and `paper`
+    /// change in it.
     pub fn preset(preset: &str, method: &str) -> Result<Config, ConfigError> {
-        let cameras = ["left_shoulder", "right_shoulder", "wrist"].map(String::from).to_vec();
-        let cfg = match preset {
-            "smoke" => Config {
-                method: method.into(),
-                preset: preset.into(),
-                cameras,
-                image_size: 128,
-                embedding_dim: 24,
-                num_heads: 2,
-                num_layers: 1,
-                rotary_position_scale: 100.0,
-                coarse_stride: 8,
-                instruction_tokens: 32,
-                instruction_dim: 384,
-                backbone: BackboneConfig { kind: BackboneKind::Small, channels: [8, 16, 16], weights: None, frozen: false },
-                ghost: GhostConfig {
-                    train_points: [64, 32, 32],
-                    inference_points: [256, 128, 128],
-                    ball_diameters: [0.16, 0.04],
-                    label_temperatures: [0.01, 0.01, 0.0025],
-                    fine_tokens: 64,
-                },
-                diffuser: Some(DiffuserConfig::preset(preset)),
-                training: TrainConfig {
-                    steps: 20,
-                    batch_size: 2,
-                    learning_rate: 3e-4,
-                    weight_decay: 0.01,
-                    seed: 0,
-                    checkpoint_every: 10,
-                    log_every: 5,
-                    rotation_weight: 1.0,
-                    gripper_weight: 1.0,
-                    augment: AugmentConfig::default(),
-                    segment_share: 0.0,
-                    denoiser_only: false,
-                    keypose_noise: [0.0, 0.0],
-                    start_noise: [0.0, 0.0],
-                },
+        let (preset, method): (Preset, Method) = (preset.parse()?, method.parse()?);
+        let mut cfg = Config {
+            method,
+            preset,
+            cameras: ["left_shoulder", "right_shoulder", "wrist"].map(String::from).to_vec(),
+            image_size: 128,
+            embedding_dim: 48,
+            num_heads: 4,
+            num_layers: 2,
+            rotary_position_scale: 100.0,
+            coarse_stride: 8,
+            instruction_tokens: 32,
+            instruction_dim: 384,
+            backbone: BackboneConfig { kind: BackboneKind::Small, channels: [16, 32, 64], weights: None, frozen: false },
+            ghost: GhostConfig {
+                train_points: [400, 300, 300],
+                inference_points: [4000, 2000, 2000],
+                ball_diameters: [0.16, 0.04],
+                label_temperatures: [0.01, 0.01, 0.0025],
+                fine_tokens: 512,
             },
-            "cpu" => Config {
-                method: method.into(),
-                preset: preset.into(),
-                cameras,
-                image_size: 128,
-                embedding_dim: 48,
-                num_heads: 4,
-                num_layers: 2,
-                rotary_position_scale: 100.0,
-                coarse_stride: 8,
-                instruction_tokens: 32,
-                instruction_dim: 384,
-                backbone: BackboneConfig { kind: BackboneKind::Small, channels: [16, 32, 64], weights: None, frozen: false },
-                ghost: GhostConfig {
-                    train_points: [400, 300, 300],
-                    inference_points: [4000, 2000, 2000],
-                    ball_diameters: [0.16, 0.04],
-                    label_temperatures: [0.01, 0.01, 0.0025],
-                    fine_tokens: 512,
-                },
-                diffuser: Some(DiffuserConfig::preset(preset)),
-                training: TrainConfig {
-                    steps: 3000,
-                    batch_size: 8,
-                    learning_rate: 3e-4,
-                    weight_decay: 0.01,
-                    seed: 0,
-                    checkpoint_every: 250,
-                    log_every: 25,
-                    rotation_weight: 1.0,
-                    gripper_weight: 1.0,
-                    augment: AugmentConfig::default(),
-                    segment_share: 0.0,
-                    denoiser_only: false,
-                    keypose_noise: [0.0, 0.0],
-                    start_noise: [0.0, 0.0],
-                },
+            diffuser: None,
+            training: TrainConfig {
+                steps: 3000,
+                batch_size: 8,
+                learning_rate: 3e-4,
+                weight_decay: 0.01,
+                seed: 0,
+                checkpoint_every: 250,
+                log_every: 25,
+                rotation_weight: 1.0,
+                gripper_weight: 1.0,
+                augment: AugmentConfig::default(),
+                segment_share: 0.0,
+                denoiser_only: false,
+                keypose_noise: [0.0, 0.0],
+                start_noise: [0.0, 0.0],
             },
-            "paper" => Config {
-                method: method.into(),
-                preset: preset.into(),
-                cameras,
-                image_size: 256,
+        };
+        match preset {
+            Preset::Cpu => {}
+            Preset::Smoke => {
+                (cfg.embedding_dim, cfg.num_heads, cfg.num_layers) = (24, 2, 1);
+                cfg.backbone.channels = [8, 16, 16];
+                cfg.ghost.train_points = [64, 32, 32];
+                cfg.ghost.inference_points = [256, 128, 128];
+                cfg.ghost.fine_tokens = 64;
+                let t = &mut cfg.training;
+                (t.steps, t.batch_size, t.checkpoint_every, t.log_every) = (20, 2, 10, 5);
+            }
+            Preset::Paper => {
+                cfg.image_size = 256;
                 // The paper's F = 60 with 4 heads gives 15-channel heads, which split rotary
                 // channel pairs across heads and break relative invariance per head: 3 heads.
-                embedding_dim: 60,
-                num_heads: 3,
-                num_layers: 2,
-                rotary_position_scale: 100.0,
-                coarse_stride: 8,
-                instruction_tokens: 32,
-                instruction_dim: 384,
+                (cfg.embedding_dim, cfg.num_heads) = (60, 3);
                 // the paper's encoder: CLIP's ResNet-50, frozen; training needs its converted
                 // weights (backbone.weights; scripts/convert_clip_weights.py)
-                backbone: BackboneConfig { kind: BackboneKind::ClipRn50, channels: [32, 64, 128], weights: None, frozen: true },
-                ghost: GhostConfig {
-                    train_points: [400, 300, 300],
-                    inference_points: [10000, 5000, 5000],
-                    ball_diameters: [0.16, 0.04],
-                    label_temperatures: [0.01, 0.01, 0.0025],
-                    fine_tokens: 3072,
-                },
-                diffuser: Some(DiffuserConfig::preset(preset)),
-                training: TrainConfig {
-                    steps: 200_000,
-                    batch_size: 24,
-                    learning_rate: 1e-4,
-                    weight_decay: 0.01,
-                    seed: 0,
-                    checkpoint_every: 5000,
-                    log_every: 100,
-                    rotation_weight: 1.0,
-                    gripper_weight: 1.0,
-                    augment: AugmentConfig::default(),
-                    segment_share: 0.0,
-                    denoiser_only: false,
-                    keypose_noise: [0.0, 0.0],
-                    start_noise: [0.0, 0.0],
-                },
-            },
-            other => return Err(ConfigError(format!("unknown preset '{other}'; presets: {}", PRESETS.join(", ")))),
-        };
-        let mut cfg = cfg;
-        if method == "act3d_regression" {
-            if let Some(d) = cfg.diffuser.as_mut() {
-                d.prediction_type = PredictionType::Sample;
+                cfg.backbone = BackboneConfig { kind: BackboneKind::ClipRn50, channels: [32, 64, 128], weights: None, frozen: true };
+                cfg.ghost.inference_points = [10000, 5000, 5000];
+                cfg.ghost.fine_tokens = 3072;
+                let t = &mut cfg.training;
+                (t.steps, t.batch_size, t.learning_rate, t.checkpoint_every, t.log_every) = (200_000, 24, 1e-4, 5000, 100);
             }
         }
+        let mut diffuser = DiffuserConfig::preset(preset);
+        if method == Method::Act3dRegression {
+            diffuser.prediction_type = PredictionType::Sample;
+        }
+        cfg.diffuser = Some(diffuser);
         cfg.validate()?;
         Ok(cfg)
     }
@@ -450,12 +449,12 @@ impl Config {
 
     /// Methods with a keypose head (all but openloop_diffusion).
     pub fn has_keypose_head(&self) -> bool {
-        self.method != "openloop_diffusion"
+        self.method != Method::OpenloopDiffusion
     }
 
     /// Methods with the trajectory network (all but act3d_planner).
     pub fn has_diffuser(&self) -> bool {
-        self.method != "act3d_planner"
+        self.method != Method::Act3dPlanner
     }
 
     /// Every size a user sets, with its upper bound.
@@ -499,12 +498,6 @@ impl Config {
             if value > max {
                 return err(format!("{name}: {value} is above the limit {max} of this build"));
             }
-        }
-        if !METHODS.contains(&self.method.as_str()) {
-            return err(format!("unknown method '{}'; methods: {}", self.method, METHODS.join(", ")));
-        }
-        if !PRESETS.contains(&self.preset.as_str()) {
-            return err(format!("unknown preset '{}'; presets: {}", self.preset, PRESETS.join(", ")));
         }
         if self.cameras.is_empty() {
             return err("cameras: at least one camera is needed".into());
@@ -576,7 +569,7 @@ impl Config {
                     return err(format!("diffuser.sampling_steps: the ddim sampler needs a step count in 2..={} (diffuser.denoising_steps), got {other:?}", d.denoising_steps));
                 }
             }
-            if d.prediction_type != PredictionType::Sample && self.method == "act3d_regression" {
+            if d.prediction_type != PredictionType::Sample && self.method == Method::Act3dRegression {
                 return err("diffuser.prediction_type: act3d_regression regresses the segment in one pass: use \"sample\"".into());
             }
         }
@@ -637,8 +630,8 @@ mod tests {
 
     #[test]
     fn presets_validate_and_round_trip() {
-        for p in PRESETS {
-            let c = Config::preset(p, "act3d_planner").unwrap();
+        for p in Preset::ALL {
+            let c = Config::preset(p.as_str(), "act3d_planner").unwrap();
             assert_eq!(Config::from_json(&c.to_json()).unwrap(), c);
         }
     }

@@ -9,8 +9,10 @@
 
 use tch::{nn, nn::Module, Kind, Tensor};
 
-use crate::act3d::{Attention, Rotary3d, Scene, Tokens, Workspace};
-use crate::config::{Config, DiffuserConfig, Sampler};
+use crate::act3d::Scene;
+use crate::attention::{Attention, Rotary3d, Tokens};
+use crate::workspace::Workspace;
+use crate::config::{Config, DiffuserConfig, Method, Sampler};
 use crate::diffusion::{sampling_schedule, sinusoidal, ChannelSchedules, NoiseSchedule, PredictionType};
 use crate::rng::Rng;
 
@@ -250,7 +252,7 @@ impl Denoiser {
             scene: nn::linear(p / "scene", fk, f, Default::default()),
             proprio: nn::linear(p / "proprio", fk, f, Default::default()),
             instruction: nn::linear(p / "instruction", fk, f, Default::default()),
-            macro_action: (cfg.method != "openloop_diffusion").then(|| mlp(p / "macro_action", 10, f)),
+            macro_action: (cfg.method != Method::OpenloopDiffusion).then(|| mlp(p / "macro_action", 10, f)),
             step: mlp(p / "step", f, f),
             trajectory_in: mlp(p / "trajectory_in", POSE_CHANNELS, f),
             index,

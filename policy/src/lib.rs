@@ -1,7 +1,8 @@
 //! ChainedDiffuser and its baselines (Xian et al., CoRL 2023), in Rust on tch.
 //!
-//! Modules: `config` (presets, validation), `act3d` (scene encoder, relative 3D attention,
-//! ghost-point keypose head, losses), `diffusion` (DDPM schedules and sampler),
+//! Modules: `config` (presets, validation), `act3d` (the scene and the ghost-point keypose head, losses),
+//! `encoder` (trunk + FPN), `lifting` (pixels to world points), `attention` (relative 3D
+//! rotary attention), `workspace` (the keypose box), `diffusion` (DDPM schedules and sampler),
 //! `denoiser` (the local trajectory diffuser), `train` (AdamW training, resumable), `checkpoint`
 //! (safetensors + config.json), `policy` (load + act), `geometry` (poses, SE(3), camera
 //! unprojection), `augment` (training-time crops of RGB-D views, proprioception noise), `dataset` (MCAP episode files into training samples), `rng`, `probe` (a
@@ -10,6 +11,7 @@
 //! module `chained_policy` (conversion and errors only).
 
 pub mod act3d;
+pub mod attention;
 pub mod augment;
 pub mod checkpoint;
 pub mod clip_resnet;
@@ -17,14 +19,17 @@ pub mod config;
 pub mod dataset;
 pub mod denoiser;
 pub mod diffusion;
+pub mod encoder;
 pub mod error;
 pub mod geometry;
 pub mod laps;
+pub mod lifting;
 pub mod policy;
 pub mod probe;
 pub mod protocol;
 pub mod rng;
 pub mod train;
+pub mod workspace;
 
 #[cfg(feature = "python")]
 mod python;

@@ -6,10 +6,11 @@ use std::time::Instant;
 
 use tch::{nn, Device, Kind, Tensor};
 
-use crate::act3d::{Act3d, KeyposeTimings, ObservationBatch, Workspace};
+use crate::act3d::{Act3d, KeyposeTimings, ObservationBatch};
+use crate::workspace::Workspace;
 use crate::denoiser::{decode_segments, Denoiser, SceneTokens};
 use crate::checkpoint::{self, CheckpointMeta};
-use crate::config::Config;
+use crate::config::{Config, Method};
 use crate::dataset::Sample;
 use crate::error::PolicyError;
 use crate::rng::Rng;
@@ -331,7 +332,7 @@ impl Policy {
                     let t = Instant::now();
                     let ctx = d.context(&SceneTokens::of(&scene), keypose.as_ref(), &ws);
                     let known = d.known_ends(&b.proprio, keypose.as_ref(), &ws);
-                    let (x0, grip) = d.sample(&mut rng, &ctx, &ws, cfg.method == "act3d_regression", &known);
+                    let (x0, grip) = d.sample(&mut rng, &ctx, &ws, cfg.method == Method::Act3dRegression, &known);
                     let mut segs = decode_segments(&x0, &grip, &ws)?;
                     if d.cfg.blend_ends {
                         segs = blend_ends(segs, &b.proprio, keypose.as_ref())?;

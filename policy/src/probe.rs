@@ -6,7 +6,7 @@ use std::path::Path;
 
 use tch::{nn, nn::Module, Device, Kind, Tensor};
 
-use crate::act3d::Trunk;
+use crate::encoder::Trunk;
 use crate::config::Config;
 use crate::error::PolicyError;
 

@@ -12,6 +12,7 @@ use std::path::Path;
 use serde::{Deserialize, Serialize};
 use serde_bytes::ByteBuf;
 
+use crate::config::{Method, Preset};
 use crate::error::PolicyError;
 use crate::policy::{KeyposeAction, Observation, Policy};
 
@@ -179,12 +180,12 @@ pub enum Request {
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct PolicyInfo {
     /// The method the checkpoint trains (chained_diffuser, act3d_planner, ...).
-    pub method: String,
+    pub method: Method,
     /// The checkpoint's identity: the CRC32 of its weights (as the harness's results rows).
     pub checkpoint_hash: String,
     pub steps_done: i64,
     /// The config preset and training seed it was trained with (results rows record both).
-    pub preset: String,
+    pub preset: Preset,
     pub train_seed: u64,
     /// Camera names in the order the observation's arrays must follow.
     pub cameras: Vec<String>,
@@ -266,10 +267,10 @@ impl ServeSettings {
 pub fn policy_info(policy: &Policy, settings: &ServeSettings) -> PolicyInfo {
     let cfg = policy.config();
     PolicyInfo {
-        method: cfg.method.clone(),
+        method: cfg.method,
         checkpoint_hash: policy.meta.weights_crc32.clone(),
         steps_done: policy.meta.steps_done,
-        preset: cfg.preset.clone(),
+        preset: cfg.preset,
         train_seed: cfg.training.seed,
         cameras: cfg.cameras.clone(),
         image_size: cfg.image_size,

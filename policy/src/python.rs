@@ -566,7 +566,7 @@ impl PyPolicy {
     #[staticmethod]
     fn untrained(config: &Bound<'_, PyAny>, workspace_min: [f64; 3], workspace_max: [f64; 3]) -> PyResult<PyPolicy> {
         let cfg = config_arg(config)?;
-        let ws = crate::act3d::Workspace { min: workspace_min, max: workspace_max };
+        let ws = crate::workspace::Workspace { min: workspace_min, max: workspace_max };
         let inner = crate::policy::Policy::untrained(cfg, ws, crate::policy::default_device()).map_err(policy_error)?;
         Ok(PyPolicy::new(inner))
     }
@@ -684,8 +684,8 @@ fn chained_policy(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.py().import("torch")?;
     m.add("__version__", env!("CARGO_PKG_VERSION"))?;
     // the crate's learned methods and presets (harness.methods names them for the CLI; a test holds them equal)
-    m.add("METHODS", crate::config::METHODS.to_vec())?;
-    m.add("PRESETS", crate::config::PRESETS.to_vec())?;
+    m.add("METHODS", crate::config::Method::ALL.iter().map(|m| m.as_str()).collect::<Vec<_>>())?;
+    m.add("PRESETS", crate::config::Preset::ALL.iter().map(|p| p.as_str()).collect::<Vec<_>>())?;
     m.add_function(wrap_pyfunction!(pose_compose, m)?)?;
     m.add_function(wrap_pyfunction!(pose_inverse, m)?)?;
     m.add_function(wrap_pyfunction!(pose_canonical, m)?)?;

@@ -10,10 +10,11 @@ use std::time::Instant;
 
 use tch::{nn, Device, Tensor};
 
-use crate::act3d::{LiftedPoints, Workspace};
+use crate::lifting::LiftedPoints;
+use crate::workspace::Workspace;
 use crate::augment;
 use crate::checkpoint::{self, CheckpointMeta, DataInfo};
-use crate::config::{AugmentConfig, Config, TrainConfig};
+use crate::config::{AugmentConfig, Config, Method, TrainConfig};
 use crate::dataset::{self, Sample};
 use crate::denoiser::SceneTokens;
 use crate::error::PolicyError;
@@ -566,7 +567,7 @@ impl Trainer<'_> {
                 }
                 let (keypose, seg) = noisy_conditioning(&cfg.training, predicted_keypose, &b.segments, start.as_ref(), step);
                 let ctx = d.context(&SceneTokens::of(&scene), keypose.as_ref(), &workspace);
-                let (mse, grip) = d.loss(&mut rng, &ctx, &seg, &b.segment_weights, &workspace, cfg.method == "act3d_regression");
+                let (mse, grip) = d.loss(&mut rng, &ctx, &seg, &b.segment_weights, &workspace, cfg.method == Method::Act3dRegression);
                 let term = &mse * dcfg.diffusion_weight + &grip * dcfg.gripper_weight;
                 loss = loss + &term;
                 backward_parts.push(("denoiser backward", term));
@@ -625,7 +626,7 @@ impl Trainer<'_> {
         laps.lap("data assembly");
         let mut rng = Rng::new(cfg.training.seed, step as u64);
         let ctx = d.context(&tokens, keypose.as_ref(), &workspace);
-        let (mse, grip) = d.loss(&mut rng, &ctx, &segments, &weights, &workspace, cfg.method == "act3d_regression");
+        let (mse, grip) = d.loss(&mut rng, &ctx, &segments, &weights, &workspace, cfg.method == Method::Act3dRegression);
         let loss = &mse * dcfg.diffusion_weight + &grip * dcfg.gripper_weight;
         finite(&loss, step)?;
         laps.lap("denoiser forward + loss");
