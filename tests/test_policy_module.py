@@ -91,3 +91,17 @@ def test_the_crate_and_the_harness_name_the_same_methods_and_presets():
     from harness.methods import LEARNED_METHODS, PRESETS
 
     assert tuple(cp.METHODS) == LEARNED_METHODS and tuple(cp.PRESETS) == PRESETS
+
+
+def test_the_harness_defaults_are_the_crate_presets():
+    """The Python side keeps its own copies of two preset facts (importing the crate costs
+    seconds, too much for building an env): the rig's image size per preset and the segment
+    length S of demos and expert segments. They must be the crate's."""
+    from harness.segments import SEGMENT_LENGTH
+    from tasks import rig
+
+    for preset in cp.PRESETS:
+        cfg = cp.default_config(preset, "chained_diffuser")
+        assert cfg["diffuser"]["segment_length"] == SEGMENT_LENGTH
+        if preset in rig.RESOLUTIONS:
+            assert cfg["image_size"] == rig.RESOLUTIONS[preset], preset
