@@ -384,6 +384,13 @@ def run_job(job: Job) -> dict:
     return info
 
 
+def start_order(ready: list[Job]) -> list[Job]:
+    """The order in which ready jobs start: evaluations first, so that a sweep cut short has
+    finished whole cells (rows a report can show) rather than checkpoints nobody evaluated;
+    otherwise plan order."""
+    return sorted(ready, key=lambda j: j.kind != "eval")
+
+
 def threads_for(ready: int, running: int, threads_alone: int | None) -> int | None:
     """libtorch threads for the next job to start, given how many jobs are ready (it among
     them) and running: every core's thread when it starts alone with no other job ready
@@ -488,7 +495,8 @@ class RayJobs:
 
 def run(spec: Spec | Ablation, progress: bool = True, log=None, backend: str = "local", address: str | None = None) -> dict:
     """Run every job whose dependencies succeeded, `spec.workers` at a time (locally) or
-    as many as the Ray cluster has CPUs."""
+    as many as the Ray cluster has CPUs; of the jobs ready, evaluations start first, the
+    rest in plan order."""
     from tqdm import tqdm
 
     jobs = plan_ablation(spec) if isinstance(spec, Ablation) else plan(spec)
@@ -545,6 +553,7 @@ def run(spec: Spec | Ablation, progress: bool = True, log=None, backend: str = "
                     continue
                 if all(d == "ok" for d in deps):
                     ready.append(j)
+            ready = start_order(ready)
             for j in ready[:max(0, jobs_runner.slots - len(running))]:
                 running[j.name] = jobs_runner.submit(j, threads=threads_for(len(ready), len(running), jobs_runner.threads_alone))
                 clock.started(j.name)

@@ -345,6 +345,21 @@ def test_wall_time_of_a_resumed_sweep_sums_its_runs_to_their_last_finished_jobs(
     assert sweep_log.wall_time(tmp_path / "nothing") is None
 
 
+def test_ready_evaluations_start_before_further_training(tmp_path):
+    from harness import sweep
+
+    spec = tmp_path / "s.toml"
+    spec.write_text(SPEC.replace('methods = ["expert"]', 'methods = ["act3d_planner", "chained_diffuser", "expert"]')
+                    .replace("demos = 0", "demos = 2").format(out=tmp_path / "out"))
+    jobs = sweep.plan(sweep.Spec.load(spec))
+    done = {"demos close_door", "train close_door act3d_planner seed0"}
+    ready = [j for j in jobs if j.name not in done and all(d in done for d in j.after)]
+    assert [j.name for j in ready][0] == "train close_door chained_diffuser seed0"  # plan order
+    order = [j.name for j in sweep.start_order(ready)]
+    assert order == ["eval close_door act3d_planner seed0 default", "eval close_door act3d_planner seed0 perturbed",
+                     "eval close_door expert default", "eval close_door expert perturbed", "train close_door chained_diffuser seed0"]
+
+
 def test_a_job_that_starts_alone_gets_every_core_and_parallel_jobs_one_share_each():
     from harness.sweep import threads_for
 
