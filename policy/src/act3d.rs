@@ -430,14 +430,7 @@ impl Act3d {
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    fn rand(shape: &[i64]) -> Tensor {
-        Tensor::randn(shape, (Kind::Float, Device::Cpu))
-    }
-
-    fn max_abs(t: &Tensor) -> f64 {
-        t.abs().max().double_value(&[])
-    }
+    use crate::test_util::{max_abs, rand};
 
     #[test]
     fn fine_tokens_at_their_indices_equal_the_whole_fine_map() {

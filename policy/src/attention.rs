@@ -131,14 +131,8 @@ impl CrossBlock {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::test_util::{max_abs, rand};
     use tch::Device;
-    fn rand(shape: &[i64]) -> Tensor {
-        Tensor::randn(shape, (Kind::Float, Device::Cpu))
-    }
-
-    fn max_abs(t: &Tensor) -> f64 {
-        t.abs().max().double_value(&[])
-    }
 
     #[test]
     fn rotary_logits_invariant_to_translating_all_tokens() {

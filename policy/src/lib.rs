@@ -33,3 +33,17 @@ pub mod workspace;
 
 #[cfg(feature = "python")]
 mod python;
+
+/// Helpers of the unit tests beside the code.
+#[cfg(test)]
+pub(crate) mod test_util {
+    use tch::{Device, Kind, Tensor};
+
+    pub fn rand(shape: &[i64]) -> Tensor {
+        Tensor::randn(shape, (Kind::Float, Device::Cpu))
+    }
+
+    pub fn max_abs(t: &Tensor) -> f64 {
+        t.abs().max().double_value(&[])
+    }
+}

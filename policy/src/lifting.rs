@@ -88,10 +88,8 @@ impl LiftedPoints {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::test_util::max_abs;
     use crate::geometry::{Intrinsics, Pose};
-    fn max_abs(t: &Tensor) -> f64 {
-        t.abs().max().double_value(&[])
-    }
 
     #[test]
     fn lifting_a_batch_equals_lifting_its_samples_one_by_one() {
