@@ -40,17 +40,22 @@ def test_initial_state_is_a_function_of_variation_and_seed(envs, task):
 
 def test_wipe_desk(envs):
     t = reset(envs, "wipe_desk")
+    # spots are wiped after a control step (ManiSkill's hook), never by evaluate(), which only reads
+    t.sponge.set_pose(sapien.Pose(p=[*t.spot_xy[0], t.SPONGE_HALF[2]]))
+    t.evaluate()
+    assert t.wiped.sum() == 0
     # near miss: the sponge swept over every spot, but lifted 1 cm off the desk
     for xy in t.spot_xy:
         t.sponge.set_pose(sapien.Pose(p=[xy[0], xy[1], t.SPONGE_HALF[2] + 0.010]))
-        t.evaluate()
+        t._after_control_step()
     assert t.wiped.sum() == 0 and not t.is_success()
     # near miss: on the desk over all spots but one
     for xy in t.spot_xy[1:]:
         t.sponge.set_pose(sapien.Pose(p=[xy[0], xy[1], t.SPONGE_HALF[2]]))
-        t.evaluate()
+        t._after_control_step()
     assert t.wiped.sum() == t.N_SPOTS - 1 and not t.is_success()
     t.sponge.set_pose(sapien.Pose(p=[*t.spot_xy[0], t.SPONGE_HALF[2]]))
+    t._after_control_step()
     assert t.is_success()
 
 
