@@ -288,24 +288,22 @@ class Executor:
         obs["proprio"] = np.concatenate([control.tcp_pose(self.env), [self.follower.gripper]])
         obs["macro_step"] = macro_step
         if self.record_every:
-            res.frames.append((res.control_steps, obs))
+            res.frames.append((self.follower.steps, obs))
         return obs
 
     def after_step(self, res: EpisodeResult, target: np.ndarray) -> None:
         """The executor's bookkeeping after each of the follower's control steps."""
-        res.control_steps = self.follower.steps
-        res.success_once = self.follower.success_once
         if self.record_every:
             self.log_state(res, target)
         # measured, stored, not enforced: the experts' own moves pass the joint limits now and
         # then (inverse-kinematics branch flips of the pose controller; results/executor_speed)
         res.peak_arm_speed = max(res.peak_arm_speed, float(np.max(np.abs(control.qvel(self.env)[:control.ARM_JOINTS]) / self.speed_limits)))
-        if self.record_every and res.control_steps % self.record_every == 0:
+        if self.record_every and self.follower.steps % self.record_every == 0:
             self.observe(res, -1)
 
     def log_state(self, res: EpisodeResult, target: np.ndarray | None) -> None:
-        """The robot state after `res.control_steps` steps (demo schema's RobotState)."""
-        res.states.append({"step": res.control_steps, "tcp_pose": control.tcp_pose(self.env).tolist(),
+        """The robot state after the follower's steps so far (demo schema's RobotState)."""
+        res.states.append({"step": self.follower.steps, "tcp_pose": control.tcp_pose(self.env).tolist(),
                            "gripper": control.gripper_openness(self.env), "gripper_target": self.follower.gripper,
                            "qpos": control.qpos(self.env).tolist(), "qvel": control.qvel(self.env).tolist(),
                            "action": (np.zeros(8) if target is None else np.asarray(target, float)).tolist()})
@@ -349,7 +347,7 @@ class Executor:
             self.follower = PoseFollower(self.env, self.control_budget, after_step=lambda target: self.after_step(res, target))
             if self.record_every:
                 self.log_state(res, None)
-            while res.macro_steps < self.macro_budget and not res.success_once:
+            while res.macro_steps < self.macro_budget and not self.follower.success_once:
                 obs = self.observe(res, res.macro_steps)
                 try:
                     action = self.policy.act(obs)
@@ -365,21 +363,20 @@ class Executor:
                     targets = self.planned_targets(res, np.asarray(action.keypose, dtype=float))
                 else:
                     segment = np.asarray(action.segment, dtype=float)
-                    check_segment_speed(segment, res.control_steps)
+                    check_segment_speed(segment, self.follower.steps)
                     targets = segment_targets(segment, self.freq)
                 if self.record_every:
-                    res.macro_log.append({"macro_step": res.macro_steps - 1, "control_step": res.control_steps,
+                    res.macro_log.append({"macro_step": res.macro_steps - 1, "control_step": self.follower.steps,
                                           "keypose": np.asarray(action.keypose, float).tolist(),
                                           "segment": None if action.segment is None else np.asarray(action.segment, float).tolist(),
                                           "path": [np.asarray(t[:3], float).tolist() for t in targets],
                                           "ghosts": action.ghosts})
-                follower = self.follower
-                follower.follow(targets, lag_limit=LAG_LIMIT, max_lag_hold=MAX_LAG_HOLD, stop_on_success=True)
-                last = targets[-1] if targets else np.concatenate([control.tcp_pose(self.env), [follower.gripper]])
-                follower.arrive(last, stop_on_success=True)
+                self.follower.follow(targets, lag_limit=LAG_LIMIT, max_lag_hold=MAX_LAG_HOLD, stop_on_success=True)
+                last = targets[-1] if targets else np.concatenate([control.tcp_pose(self.env), [self.follower.gripper]])
+                self.follower.arrive(last, stop_on_success=True)
                 settle = GRIP_SETTLE_STEPS if abs(last[7] - gripper_before) > 0.5 else SETTLE_STEPS
-                follower.hold(0 if follower.success_once else settle, last)
-            if not res.success_once:
+                self.follower.hold(0 if self.follower.success_once else settle, last)
+            if not self.follower.success_once:
                 res.failure_reason = "timeout"
                 res.failure_detail = f"{res.macro_steps} macro steps: {self.task.failure_detail()}"
         except (EpisodeFailure, FollowFailure) as e:
@@ -387,6 +384,8 @@ class Executor:
         except Exception as e:  # noqa: BLE001 - recorded, never hidden
             res.failure_reason = "harness_error"
             res.failure_detail = f"{type(e).__name__}: {e} | {traceback.format_exc(limit=3)[-600:]}"
+        if self.follower is not None:  # the episode's steps, success and physics time are the follower's
+            res.control_steps, res.success_once, res.physics_s = self.follower.steps, self.follower.success_once, self.follower.physics_s
         try:
             # an episode stopped at a safety fault ends there, whatever the scene looks like
             res.success_at_end = res.failure_reason != "safety_limit" and bool(self.task.is_success())
@@ -395,7 +394,5 @@ class Executor:
         res.success_once = res.success_once or res.success_at_end
         if res.success_once:
             res.failure_reason, res.failure_detail = None, ""
-        if self.follower is not None:  # (a step that failed ran no after_step)
-            res.control_steps, res.physics_s = self.follower.steps, self.follower.physics_s
         res.wall_s = time.perf_counter() - t0
         return res

@@ -12,6 +12,8 @@ import numpy as np
 
 from harness import control
 from harness.training import apply_override, demo_folders
+
+
 def error_summary(errors: list[dict]) -> dict:
     pos = np.array([e["position_error_m"] for e in errors]) * 100.0
     rot = np.array([e["rotation_error_deg"] for e in errors])

@@ -61,8 +61,8 @@ import traceback
 from pathlib import Path
 
 from harness.methods import LEARNED_METHODS, METHOD_ORDER, PRESETS
-from harness.sweep_log import RUNS_LOG, TimeLeft
 from harness.results import arm_label
+from harness.sweep_log import RUNS_LOG, TimeLeft
 
 CAMERAS = ("default", "perturbed")
 

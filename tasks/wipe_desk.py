@@ -68,7 +68,9 @@ class WipeDesk(RigTask):
         p = self.sponge.pose
         return p.p[0].cpu().numpy().astype(np.float64), p.q[0].cpu().numpy().astype(np.float64)
 
-    def _update_wiped(self):
+    def _after_control_step(self):
+        """A spot is wiped (and hidden) once the sponge's bottom passes over it: updated after
+        every control step (ManiSkill's hook, before its `evaluate()`, which only reads it)."""
         pos, q = self._sponge_pose()
         r = Rotation.from_quat([q[1], q[2], q[3], q[0]])
         # lowest point of the sponge box (its bottom face when it lies flat)
@@ -82,11 +84,6 @@ class WipeDesk(RigTask):
         for i in np.flatnonzero(newly):
             self.spots[i].set_pose(sapien.Pose(p=[*self.spot_xy[i], self.HIDDEN_Z]))
         self.wiped |= under
-
-    def _after_control_step(self):
-        """A spot is wiped (and hidden) once the sponge's bottom passes over it: updated after
-        every control step, before ManiSkill's `evaluate()`, which only reads it."""
-        self._update_wiped()
 
     def evaluate(self):
         return {"success": torch.tensor([bool(self.wiped.all())]), "spots_wiped": torch.tensor([int(self.wiped.sum())])}
