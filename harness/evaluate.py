@@ -23,12 +23,11 @@ import numpy as np
 from scipy.spatial.transform import Rotation, Slerp
 
 from harness import control
-from harness.follower import MAX_CATCH_UP, SETTLE_STEPS, FollowFailure, PoseFollower
+from harness.follower import GRIP_STEPS, MAX_CATCH_UP, SETTLE_STEPS, FollowFailure, PoseFollower
 from harness.keyframes import extract_keyframes
 from harness.segments import SEGMENT_LENGTH, resample_segment
 
 WAYPOINT_HZ = control.WAYPOINT_HZ
-GRIP_SETTLE_STEPS = 10  # control steps held after a segment that opens or closes the gripper (as the expert's Grip)
 # The Panda's Cartesian velocity limits (harness.control): a segment whose waypoints, followed
 # at 10 Hz, move the TCP faster ends the episode as `safety_limit`, as the robot's controller
 # would refuse it, so a success reached by thrashing through the scene is not one. (How the
@@ -266,7 +265,7 @@ class Executor:
         self.task = env.unwrapped
         self.freq = float(self.task.control_freq)
         self.macro_budget = macro_budget or self.task.MACRO_STEP_BUDGET
-        per_macro = (SEGMENT_LENGTH - 1) * max(1, int(round(self.freq / WAYPOINT_HZ))) * 2 + MAX_CATCH_UP + GRIP_SETTLE_STEPS
+        per_macro = (SEGMENT_LENGTH - 1) * max(1, int(round(self.freq / WAYPOINT_HZ))) * 2 + MAX_CATCH_UP + GRIP_STEPS
         self.control_budget = control_budget or self.macro_budget * per_macro
         self.record_every = record_every
         self._planner = planner
@@ -374,7 +373,7 @@ class Executor:
                 self.follower.follow(targets, lag_limit=LAG_LIMIT, max_lag_hold=MAX_LAG_HOLD, stop_on_success=True)
                 last = targets[-1] if targets else np.concatenate([control.tcp_pose(self.env), [self.follower.gripper]])
                 self.follower.arrive(last, stop_on_success=True)
-                settle = GRIP_SETTLE_STEPS if abs(last[7] - gripper_before) > 0.5 else SETTLE_STEPS
+                settle = GRIP_STEPS if abs(last[7] - gripper_before) > 0.5 else SETTLE_STEPS
                 self.follower.hold(0 if self.follower.success_once else settle, last)
             if not self.follower.success_once:
                 res.failure_reason = "timeout"

@@ -32,6 +32,7 @@ from harness import control
 REACH_TOLERANCE = 0.005  # m: after a move, hold its last pose until the TCP is this close ...
 MAX_CATCH_UP = 20  # ... for up to this many control steps
 SETTLE_STEPS = 5  # control steps held after every move (the arm stops: a keyframe)
+GRIP_STEPS = 10  # control steps held to open or close the gripper (the fingers move)
 
 
 def success_of(info: dict) -> bool:

@@ -12,7 +12,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 if TYPE_CHECKING:
-    from harness.sweep import Job
+    from harness.sweep_plan import Job
 
 
 def cost_class(job: Job) -> tuple:

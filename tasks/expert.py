@@ -24,13 +24,12 @@ import numpy as np
 from scipy.spatial.transform import Rotation, Slerp
 
 from harness import control
-from harness.follower import SETTLE_STEPS, FollowFailure, PoseFollower
+from harness.follower import GRIP_STEPS, SETTLE_STEPS, FollowFailure, PoseFollower
 from harness.planner import PlanningFailure, panda_planner, plan_to_pose, plan_via_pose
 
 LINEAR_SPEED = 0.20  # m/s, Cartesian moves
 CONTACT_SPEED = 0.08  # m/s, moves in contact (pushes, pulls, wipes)
 ANGULAR_SPEED = 1.2  # rad/s
-GRIP_STEPS = 10  # control steps to open or close the gripper
 DETOUR_MIN_MOVE = 0.15  # m: shorter free moves are never detoured (ExpertRunner's `detour`)
 PERTURBATION_STREAM = 11  # random stream of a perturbed demonstration (apart from the task's own draws)
 

@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 
 from harness import results as store
-from harness import sweep
+from harness import sweep_plan
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -102,23 +102,23 @@ def test_ablation_spec_errors_name_the_problem(tmp_path):
         spec = _write(tmp_path, "a.toml", f'name = "a"\nbase = "{base}"\ntasks = ["close_door"]\nmethod = "chained_diffuser"\n'
                                           f'{body}\nepisodes = 1\nout = "{tmp_path / "a"}"\n')
         with pytest.raises(ValueError, match=message):
-            sweep.load(spec)
+            sweep_plan.load(spec)
     spec = _write(tmp_path, "b.toml", f'name = "b"\nbase = "{base}"\ntasks = ["wipe_desk"]\nmethod = "chained_diffuser"\n'
                                       f'factor = "ghost.inference_points"\nvalues = [[1, 1, 1]]\ndefault = [1, 1, 1]\nepisodes = 1\nout = "x"\n')
     with pytest.raises(ValueError, match="not in the base spec"):
-        sweep.load(spec)
+        sweep_plan.load(spec)
 
 
 def _spec_key_is_checked_and_carried(tmp_path, key, good, kind, carried, bad):
     """A spec key: `good` (its TOML value) reaches every job of `kind` as `carried(job)`;
     each bad value is refused at load with an error matching its message."""
     spec = _write(tmp_path, f"{key}.toml", BASE.format(out=tmp_path / key) + f"{key} = {good}\n")
-    jobs = [j for j in sweep.plan(sweep.load(spec)) if j.kind == kind]
+    jobs = [j for j in sweep_plan.plan(sweep_plan.load(spec)) if j.kind == kind]
     assert jobs and all(carried(j) for j in jobs)
     for body, message in bad.items():
         spec = _write(tmp_path, "bad.toml", BASE.format(out=tmp_path / "bad") + f"{key} = {body}\n")
         with pytest.raises(ValueError, match=message):
-            sweep.load(spec)
+            sweep_plan.load(spec)
 
 
 def test_spec_demo_settings_and_train_overrides_are_checked_and_reach_their_jobs(tmp_path):
@@ -136,7 +136,7 @@ def test_spec_demo_settings_and_train_overrides_are_checked_and_reach_their_jobs
     # one method's overrides reach its own training jobs only, after train_overrides; checked against its config
     spec = _write(tmp_path, "mo.toml", BASE.format(out=tmp_path / "mo") + 'train_overrides = { "training.rotation_weight" = 10.0 }\n'
                   '[method_overrides.chained_diffuser]\n"training.rotation_weight" = 2.0\n"training.keypose_noise" = [0.02, 20]\n')
-    overrides = {j.args["method"]: j.args["overrides"] for j in sweep.plan(sweep.load(spec)) if j.kind == "train"}
+    overrides = {j.args["method"]: j.args["overrides"] for j in sweep_plan.plan(sweep_plan.load(spec)) if j.kind == "train"}
     assert overrides == {"act3d_planner": {"training.rotation_weight": 10.0},
                          "chained_diffuser": {"training.rotation_weight": 2.0, "training.keypose_noise": [0.02, 20]}}
     for body, message in {'[method_overrides.act3d_planner]\n"training.keypose_noise" = [0.02, 20]\n': "keypose_noise",
@@ -144,7 +144,7 @@ def test_spec_demo_settings_and_train_overrides_are_checked_and_reach_their_jobs
                           'method_overrides = { chained_diffuser = 1 }\n': "table of config overrides"}.items():
         spec = _write(tmp_path, "bad.toml", BASE.format(out=tmp_path / "bad") + body)
         with pytest.raises(ValueError, match=message):
-            sweep.load(spec)
+            sweep_plan.load(spec)
 
 
 def test_demos_recorded_with_other_perturbation_settings_are_refused(tmp_path):
@@ -167,6 +167,6 @@ def test_every_shipped_spec_loads_and_plans(spec, monkeypatch):
     """The specs `make benchmark` and `make ablation` run: each loads (its keys, tasks, methods and
     overrides checked against each method's config) and plans jobs."""
     monkeypatch.chdir(ROOT)  # ablations name their base relative to the repository
-    loaded = sweep.load(spec)
-    jobs = sweep.plan_ablation(loaded) if isinstance(loaded, sweep.Ablation) else sweep.plan(loaded)
+    loaded = sweep_plan.load(spec)
+    jobs = sweep_plan.plan_ablation(loaded) if isinstance(loaded, sweep_plan.Ablation) else sweep_plan.plan(loaded)
     assert any(j.kind == "eval" for j in jobs)

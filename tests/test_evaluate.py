@@ -290,13 +290,13 @@ def test_ray_backend_runs_the_same_jobs_and_merges_shards(tmp_path):
 def test_time_left_after_a_restart_counts_finished_jobs_as_reruns_and_the_rest_at_measured_times(tmp_path):
     """The progress display's estimate: a sweep restarted after kill -9 must not read the
     quick reruns of finished jobs as the pace of the whole sweep."""
-    from harness import sweep, sweep_log
+    from harness import sweep_log, sweep_plan
 
     spec = tmp_path / "s.toml"
     spec.write_text(f'name = "eta"\npreset = "smoke"\ntasks = ["close_door", "open_box"]\n'
                     f'methods = ["openloop_diffusion", "expert"]\ntrain_seeds = [0]\nepisodes = 4\n'
                     f'cameras = ["default"]\ndemos = 2\nout = "{tmp_path / "out"}"\nworkers = 2\n')
-    jobs = sweep.plan(sweep.Spec.load(spec))
+    jobs = sweep_plan.plan(sweep_plan.Spec.load(spec))
     names = [j.name for j in jobs]
     assert names == ["demos close_door", "train close_door openloop_diffusion seed0", "eval close_door openloop_diffusion seed0 default",
                      "eval close_door expert default", "demos open_box", "train open_box openloop_diffusion seed0",
@@ -346,12 +346,12 @@ def test_wall_time_of_a_resumed_sweep_sums_its_runs_to_their_last_finished_jobs(
 
 
 def test_ready_evaluations_start_before_further_training(tmp_path):
-    from harness import sweep
+    from harness import sweep, sweep_plan
 
     spec = tmp_path / "s.toml"
     spec.write_text(SPEC.replace('methods = ["expert"]', 'methods = ["act3d_planner", "chained_diffuser", "expert"]')
                     .replace("demos = 0", "demos = 2").format(out=tmp_path / "out"))
-    jobs = sweep.plan(sweep.Spec.load(spec))
+    jobs = sweep_plan.plan(sweep_plan.Spec.load(spec))
     done = {"demos close_door", "train close_door act3d_planner seed0"}
     ready = [j for j in jobs if j.name not in done and all(d in done for d in j.after)]
     assert [j.name for j in ready][0] == "train close_door chained_diffuser seed0"  # plan order

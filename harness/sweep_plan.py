@@ -1,0 +1,320 @@
+"""What a sweep runs: its spec (benchmark or ablation, TOML, checked on load) and the plan,
+the grid of demo, training and evaluation jobs (tasks x methods x training seeds x camera
+settings) with their dependencies. harness/sweep.py runs the plan.
+
+The spec is TOML:
+
+    name = "smoke"
+    preset = "smoke"                 # policy preset: smoke | cpu | paper
+    tasks = ["close_door"]
+    methods = ["expert", "act3d_planner", "chained_diffuser"]
+    train_seeds = [0]
+    episodes = 2                     # evaluation episodes per (task, method, seed, camera)
+    cameras = ["default", "perturbed"]
+    demos = 2                        # demos per task (recorded when missing)
+    out = "runs/sweep/smoke"         # demos/, checkpoints/, results.sqlite, sweep.log
+    workers = 2
+    steps = { act3d_planner = 20 }   # optional: training steps per method
+    demo_perturbation = { posture_std = 0.3, position_std = 0.02, rotation_std_deg = 5.0 }
+                                     # optional: DART-style demos (tasks.expert.Perturbation)
+    demo_keyframe_views = { count = 3 }  # optional: perturbed keypose samples (harness.demos.KeyframeViews)
+    train_overrides = { "training.rotation_weight" = 10 }  # optional: config overrides for every training job
+
+    [method_overrides.chained_diffuser]  # optional: overrides for one method's training jobs (after train_overrides)
+    "training.denoiser_only" = true
+
+An ablation spec (it has a `factor`) varies one setting of one method on some tasks of a
+benchmark spec (`base`), reusing that benchmark's demos and trained checkpoints:
+
+    name = "ghost_points"
+    base = "benchmarks/cpu.toml"
+    tasks = ["open_fridge"]
+    method = "chained_diffuser"
+    factor = "ghost.inference_points"   # an inference setting: the same checkpoint, evaluated per value
+    values = [[1000, 500, 500], [4000, 2000, 2000]]
+    default = [4000, 2000, 2000]        # the base's value: every other arm is paired with it
+    episodes = 10
+    out = "runs/ablations/ghost_points"
+
+Any other factor is a training setting (a config key, e.g. "diffuser.segment_length"): each
+value other than the default trains its own checkpoint (from the base's keypose head where
+the method has one). Each arm's rows are stored under the method label
+"METHOD FACTOR=VALUE", so the report pairs arms on the same episodes like methods.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import tomllib
+from pathlib import Path
+
+from harness.methods import LEARNED_METHODS, METHOD_ORDER, PRESETS
+from harness.results import arm_label
+
+CAMERAS = ("default", "perturbed")
+
+
+def _read_toml(path: str | Path) -> dict:
+    try:
+        return tomllib.loads(Path(path).read_text())
+    except (OSError, tomllib.TOMLDecodeError) as e:
+        raise ValueError(f"{path}: cannot read the sweep spec ({e})") from e
+
+
+def _read_spec(path: str | Path, cls) -> dict:
+    """A spec file's TOML, with its keys checked against the fields of `cls`."""
+    raw = _read_toml(path)
+    fields = {f.name for f in dataclasses.fields(cls)}
+    unknown = set(raw) - fields
+    if unknown:
+        raise ValueError(f"{path}: unknown keys {sorted(unknown)}; a spec has {sorted(fields)}")
+    required = {f.name for f in dataclasses.fields(cls) if f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING}
+    missing = required - set(raw)
+    if missing:
+        raise ValueError(f"{path}: missing keys {sorted(missing)}")
+    return raw
+
+
+@dataclasses.dataclass
+class Spec:
+    name: str
+    preset: str
+    tasks: list[str]
+    methods: list[str]
+    train_seeds: list[int]
+    episodes: int
+    cameras: list[str]
+    demos: int
+    out: str
+    workers: int = 1
+    steps: dict = dataclasses.field(default_factory=dict)
+    seed_start: int | None = None
+    # macro steps per evaluation episode (default: the task's budget); the smoke preset
+    # caps it so a pipeline check stays short
+    macro_budget: int | None = None
+    # camera perturbation only where the paper measures it (Table 4: group A)
+    perturb_groups: list = dataclasses.field(default_factory=lambda: ["A", "B"])
+    # DART-style noise in the recorded demos: tasks.expert.Perturbation's settings ({}: plain demos)
+    demo_perturbation: dict = dataclasses.field(default_factory=dict)
+    # perturbed keypose samples at the demos' free keyframes: harness.demos.KeyframeViews' settings ({}: none)
+    demo_keyframe_views: dict = dataclasses.field(default_factory=dict)
+    # config overrides for every training job, e.g. { "training.rotation_weight" = 10 }
+    train_overrides: dict = dataclasses.field(default_factory=dict)
+    # config overrides for one method's training jobs, applied after train_overrides,
+    # e.g. { chained_diffuser = { "training.denoiser_only" = true } }
+    method_overrides: dict = dataclasses.field(default_factory=dict)
+
+    def overrides_for(self, method: str) -> dict:
+        """The config overrides of `method`'s training jobs: train_overrides, then its own."""
+        return {**self.train_overrides, **self.method_overrides.get(method, {})}
+
+    @staticmethod
+    def load(path: str | Path) -> "Spec":
+        from tasks import registry
+
+        spec = Spec(**_read_spec(path, Spec))
+        if spec.preset not in PRESETS:
+            raise ValueError(f"{path}: preset {spec.preset!r}; presets: {', '.join(PRESETS)}")
+        for t in spec.tasks:
+            if t not in registry.TASKS:
+                raise ValueError(f"{path}: unknown task {t!r}; the suite has {', '.join(sorted(registry.TASKS))}")
+        for m in spec.methods:
+            if m not in METHOD_ORDER:
+                raise ValueError(f"{path}: unknown method {m!r}; methods: {', '.join(METHOD_ORDER)}")
+        for c in spec.cameras:
+            if c not in CAMERAS:
+                raise ValueError(f"{path}: unknown camera setting {c!r}; use {', '.join(CAMERAS)}")
+        if spec.episodes <= 0 or spec.demos < 0 or spec.workers <= 0:
+            raise ValueError(f"{path}: episodes and workers must be positive, demos >= 0")
+        import chained_policy as cp
+
+        from harness.training import apply_override
+        from tasks.expert import Perturbation
+
+        learned = [m for m in spec.methods if m != "expert"]
+        for method, overrides in spec.method_overrides.items():
+            if method not in learned or not isinstance(overrides, dict):
+                raise ValueError(f"{path}: method_overrides.{method}: expected a table of config overrides for one of "
+                                 f"the spec's learned methods ({', '.join(learned)})")
+        for method in learned:
+            cfg = cp.default_config(spec.preset, method)
+            try:
+                for key, value in spec.overrides_for(method).items():
+                    apply_override(cfg, f"{key}={json.dumps(value)}")
+                cp.validate_config(cfg)
+            except ValueError as e:
+                raise ValueError(f"{path}: train_overrides / method_overrides for {method}: {e}") from None
+        try:
+            Perturbation(**spec.demo_perturbation)
+        except (TypeError, ValueError) as e:
+            raise ValueError(f"{path}: demo_perturbation: {e}; keys: {', '.join(Perturbation.SETTINGS)}") from None
+        from harness.demos import KeyframeViews
+
+        try:
+            KeyframeViews(**spec.demo_keyframe_views)
+        except (TypeError, ValueError) as e:
+            raise ValueError(f"{path}: demo_keyframe_views: {e}; keys: {', '.join(KeyframeViews.SETTINGS)}") from None
+        return spec
+
+
+@dataclasses.dataclass
+class Job:
+    kind: str  # demos | train | eval
+    name: str
+    args: dict
+    after: list[str]
+
+
+HEAD_METHODS = ("chained_diffuser", "act3d_regression")  # trained from the act3d_planner keypose head
+
+
+def checkpoint_dir(out: str | Path, task: str, method: str, seed: int) -> str:
+    return str(Path(out) / "checkpoints" / task / method / f"seed{seed}")
+
+
+def train_job_name(task: str, method: str, seed: int) -> str:
+    return f"train {task} {method} seed{seed}"
+
+
+def plan(spec: Spec) -> list[Job]:
+    out = Path(spec.out)
+    jobs = []
+    learned = [m for m in spec.methods if m != "expert"]
+    for task in spec.tasks:
+        demos = str(out / "demos" / task)
+        if learned:
+            jobs.append(Job("demos", f"demos {task}", {"task": task, "episodes": spec.demos, "out": demos,
+                                                       "perturbation": spec.demo_perturbation,
+                                                       "keyframe_views": spec.demo_keyframe_views}, []))
+        for seed in spec.train_seeds:
+            for method in learned:
+                after = [f"demos {task}"]
+                init_from = None
+                if method in HEAD_METHODS and "act3d_planner" in learned:
+                    # reuse the trained keypose head instead of retraining it
+                    init_from = checkpoint_dir(out, task, "act3d_planner", seed)
+                    after.append(train_job_name(task, "act3d_planner", seed))
+                jobs.append(Job("train", train_job_name(task, method, seed),
+                                {"task": task, "method": method, "preset": spec.preset, "seed": seed, "demos": demos,
+                                 "out": checkpoint_dir(out, task, method, seed), "steps": spec.steps.get(method),
+                                 "init_from": init_from, "overrides": spec.overrides_for(method)}, after))
+        from tasks import registry
+
+        cameras = [c for c in spec.cameras if c == "default" or registry.task_class(task).GROUP in spec.perturb_groups]
+        for method in spec.methods:
+            seeds = [None] if method == "expert" else spec.train_seeds
+            for seed in seeds:
+                ckpt = None if method == "expert" else checkpoint_dir(out, task, method, seed)
+                for camera in cameras:
+                    tag = "" if seed is None else f" seed{seed}"
+                    jobs.append(Job("eval", f"eval {task} {method}{tag} {camera}",
+                                    {"task": task, "method": method, "checkpoint": ckpt, "episodes": spec.episodes,
+                                     "camera_perturb": camera == "perturbed", "results": str(out / "results.sqlite"),
+                                     "seed_start": spec.seed_start, "macro_budget": spec.macro_budget},
+                                    [] if seed is None else [train_job_name(task, method, seed)]))
+    return jobs
+
+
+# inference settings of a trained checkpoint, by the make_policy argument that sets them
+INFERENCE_FACTORS = {"ghost.inference_points": "ghost_points", "diffuser.blend_ends": "blend_ends",
+                     "diffuser.sampling_steps": "sampling_steps"}
+
+
+@dataclasses.dataclass
+class Ablation:
+    name: str
+    base: str
+    tasks: list[str]
+    method: str
+    factor: str
+    values: list
+    default: object
+    episodes: int
+    out: str
+    workers: int = 1
+    train_seed: int = 0
+    camera: str = "default"
+    steps: int | None = None  # training steps of the arms that train (default: the base's for the method)
+
+    @staticmethod
+    def load(path: str | Path) -> "Ablation":
+        ab = Ablation(**_read_spec(path, Ablation))
+        base = ab.base_spec()
+        if ab.method not in LEARNED_METHODS:
+            raise ValueError(f"{path}: method {ab.method!r}; an ablation varies a learned method: {', '.join(LEARNED_METHODS)}")
+        if ab.method not in base.methods:
+            raise ValueError(f"{path}: the base spec {ab.base} does not train {ab.method}")
+        outside = [t for t in ab.tasks if t not in base.tasks]
+        if outside:
+            raise ValueError(f"{path}: tasks {outside} are not in the base spec {ab.base}")
+        if ab.default not in ab.values:
+            raise ValueError(f"{path}: default {ab.default!r} is not among the values {ab.values}")
+        if ab.camera not in CAMERAS:
+            raise ValueError(f"{path}: unknown camera setting {ab.camera!r}; use {', '.join(CAMERAS)}")
+        if ab.factor == "diffuser.blend_ends" and (ab.method == "act3d_planner" or not all(isinstance(v, bool) for v in ab.values)):
+            raise ValueError(f"{path}: diffuser.blend_ends takes true / false, for a method with a denoiser (not act3d_planner)")
+        if ab.factor == "diffuser.sampling_steps" and (ab.method == "act3d_planner" or not all(
+                v == "ddpm" or (isinstance(v, int) and not isinstance(v, bool) and v >= 2) for v in ab.values)):
+            raise ValueError(f"{path}: diffuser.sampling_steps takes \"ddpm\" (all K steps, the paper's sampler) or a "
+                             "number of DDIM steps >= 2, for a method with a denoiser (not act3d_planner)")
+        if ab.factor not in INFERENCE_FACTORS:
+            import chained_policy as cp
+
+            from harness.training import apply_override
+
+            cfg = cp.default_config(base.preset, ab.method)
+            for v in ab.values:
+                try:
+                    apply_override(cfg, f"{ab.factor}={json.dumps(v)}")
+                    cp.validate_config(cfg)
+                except Exception as e:  # noqa: BLE001 - said with the spec's name
+                    raise ValueError(f"{path}: {ab.factor}={v!r}: {e}") from e
+        return ab
+
+    def base_spec(self) -> Spec:
+        return Spec.load(self.base)
+
+    def arms(self) -> list[str]:
+        return [arm_label(self.method, self.factor, v) for v in self.values]
+
+
+def plan_ablation(ab: Ablation) -> list[Job]:
+    """The base's demo and training jobs these arms need (idempotent: done ones return at
+    once), the arms' own training jobs, and one evaluation job per (task, arm)."""
+    base = ab.base_spec()
+    base.tasks = list(ab.tasks)
+    uses_head = ab.method in HEAD_METHODS and "act3d_planner" in base.methods
+    base.methods = [m for m in base.methods if m == ab.method or (uses_head and m == "act3d_planner")]
+    base.train_seeds = [ab.train_seed]
+    jobs = [j for j in plan(base) if j.kind != "eval"]
+    seed = ab.train_seed
+    for task in ab.tasks:
+        for value, arm in zip(ab.values, ab.arms()):
+            inference, ckpt, after = {}, checkpoint_dir(base.out, task, ab.method, seed), train_job_name(task, ab.method, seed)
+            if ab.factor in INFERENCE_FACTORS:
+                inference = {INFERENCE_FACTORS[ab.factor]: value}
+            elif value != ab.default:
+                tag = json.dumps(value, separators=(",", ":"))
+                ckpt = str(Path(ab.out) / "checkpoints" / task / ab.method / f"{ab.factor}={tag}" / f"seed{seed}")
+                init_from = None
+                deps = [f"demos {task}"]
+                if uses_head:
+                    init_from = checkpoint_dir(base.out, task, "act3d_planner", seed)
+                    deps.append(train_job_name(task, "act3d_planner", seed))
+                after = f"train {task} {arm}"
+                jobs.append(Job("train", after, {"task": task, "method": ab.method, "preset": base.preset, "seed": seed,
+                                                 "demos": str(Path(base.out) / "demos" / task), "out": ckpt,
+                                                 "steps": ab.steps or base.steps.get(ab.method), "init_from": init_from,
+                                                 "overrides": {**base.overrides_for(ab.method), ab.factor: value}}, deps))
+            jobs.append(Job("eval", f"eval {task} {arm} {ab.camera}",
+                            {"task": task, "method": ab.method, "checkpoint": ckpt, "episodes": ab.episodes,
+                             "camera_perturb": ab.camera == "perturbed", "results": str(Path(ab.out) / "results.sqlite"),
+                             "seed_start": base.seed_start, "macro_budget": base.macro_budget,
+                             "arm": arm, "inference": inference}, [after]))
+    return jobs
+
+
+def load(path: str | Path) -> Spec | Ablation:
+    """A benchmark spec, or an ablation spec (one with a `factor`)."""
+    return Ablation.load(path) if "factor" in _read_toml(path) else Spec.load(path)
