@@ -75,6 +75,44 @@ def test_resumed_training_equals_uninterrupted_bit_for_bit(demo_dir, trained, tm
     assert (part / "optimizer.safetensors").read_bytes() == (out / "optimizer.safetensors").read_bytes()
 
 
+def as_format1(folder: Path):
+    """Rewrite a checkpoint folder as format 1 wrote it (policy/src/checkpoint.rs: the
+    encoder's and the keypose head's tensors at the root of the names)."""
+    import zlib
+
+    from safetensors.numpy import load_file, save_file
+
+    def old(name: str) -> str:
+        prefix, _, var = name.partition(".") if name[:2] in ("m.", "v.") else ("", "", name)
+        for group in ("encoder.", "keypose."):
+            var = var.removeprefix(group)
+        return f"{prefix}.{var}" if prefix else var
+
+    for file in ("model.safetensors", "optimizer.safetensors"):
+        tensors = load_file(str(folder / file))
+        save_file({old(n): t for n, t in tensors.items()}, str(folder / file))
+    meta = json.loads((folder / "config.json").read_text())
+    meta["format"] = 1
+    meta["weights_crc32"] = f"{zlib.crc32((folder / 'model.safetensors').read_bytes()):08x}"
+    (folder / "config.json").write_text(json.dumps(meta))
+
+
+def test_a_format_1_checkpoint_loads_and_resumes_to_the_same_weights(demo_dir, trained, tmp_path):
+    """Checkpoints written before the tensor layout of format 2 (2026-12-20) load as they
+    are and resume exactly (weights and optimizer moments mapped to the new names)."""
+    out, _, _ = trained
+    cfg = smoke(60, log_every=10, checkpoint_every=30)
+    part = tmp_path / "part"
+    cp.train(cfg, [str(demo_dir)], str(part), stop_after=30)
+    as_format1(part)
+    assert json.loads((part / "config.json").read_text())["format"] == 1
+    assert cp.Policy.load(str(part)).meta["steps_done"] == 30
+    s = cp.train(cfg, [str(demo_dir)], str(part))
+    assert s["resumed_from"] == 30 and json.loads((part / "config.json").read_text())["format"] == 2
+    assert (part / "model.safetensors").read_bytes() == (out / "model.safetensors").read_bytes()
+    assert (part / "optimizer.safetensors").read_bytes() == (out / "optimizer.safetensors").read_bytes()
+
+
 def test_resume_refuses_other_data_or_config(demo_dir, trained, tmp_path):
     out, _, _ = trained
     other = tmp_path / "other"

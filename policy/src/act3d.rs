@@ -4,11 +4,13 @@
 //! beside it: `encoder` (trunk + FPN), `lifting` (pixels to world points), `attention`
 //! (relative 3D rotary cross-attention), `workspace` (the box keyposes lie in). Every layer
 //! is built from a path into the variable store, so the checkpoint's tensor names read like
-//! this module tree (`backbone.stem.conv.weight`).
+//! this module tree (`encoder.backbone.stem.conv.weight`, `keypose.ghost_stages.0...`; the
+//! layout's history in crate::checkpoint).
 
 use tch::{nn, nn::Module, Device, Kind, Tensor};
 
 use crate::attention::{CrossBlock, Rotary3d, Tokens};
+use crate::checkpoint::{ENCODER, KEYPOSE};
 use crate::config::Config;
 use crate::encoder::{Fpn, Trunk};
 use crate::laps::Laps;
@@ -238,7 +240,29 @@ pub fn canonical_quaternion(raw: &Tensor) -> Tensor {
     q * sign.unsqueeze(-1)
 }
 
-/// The keypose predictor (Act3D head) with its scene encoder.
+/// The ghost-point head: three attention stages and the rotation + gripper MLP
+/// (checkpoint tensors `keypose.*`). Only methods with a keypose head have one.
+#[derive(Debug)]
+struct GhostHead {
+    stages: Vec<GhostStage>,
+    head1: nn::Linear,
+    head2: nn::Linear,
+}
+
+impl GhostHead {
+    fn new(p: &nn::Path, cfg: &Config) -> GhostHead {
+        let f = cfg.embedding_dim;
+        GhostHead {
+            stages: (0..3).map(|i| GhostStage::new(p / "ghost_stages" / i, cfg)).collect(),
+            head1: nn::linear(p / "rotation_gripper" / "0", f, f, Default::default()),
+            head2: nn::linear(p / "rotation_gripper" / "1", f, 5, Default::default()),
+        }
+    }
+}
+
+/// The keypose predictor (Act3D head) with its scene encoder: the encoder's layers are the
+/// checkpoint's `encoder.*` tensors (trunk, FPN, proprio and instruction projections), the
+/// ghost-point head's `keypose.*` (absent where the method has no keypose head).
 #[derive(Debug)]
 pub struct Act3d {
     pub rotary: Rotary3d,
@@ -247,9 +271,7 @@ pub struct Act3d {
     proprio1: nn::Linear,
     proprio2: nn::Linear,
     instruction: nn::Linear,
-    stages: Vec<GhostStage>,
-    head1: nn::Linear,
-    head2: nn::Linear,
+    head: Option<GhostHead>,
     ncam: i64,
     coarse_stride: i64,
     fine_tokens: i64,
@@ -260,22 +282,38 @@ pub struct Act3d {
 impl Act3d {
     pub fn new(root: &nn::Path, cfg: &Config) -> Act3d {
         let f = cfg.embedding_dim;
+        let encoder = root / ENCODER;
+        let backbone = Trunk::new(&encoder / "backbone", &cfg.backbone);
+        let fpn = Fpn::new(&encoder / "fpn", &Trunk::channels(&cfg.backbone), f);
+        let proprio1 = nn::linear(&encoder / "proprio" / "0", 8, f, Default::default());
+        let proprio2 = nn::linear(&encoder / "proprio" / "1", f, f, Default::default());
+        let instruction = nn::linear(&encoder / "instruction", cfg.instruction_dim, f, Default::default());
+        let head = if cfg.has_keypose_head() {
+            Some(GhostHead::new(&(root / KEYPOSE), cfg))
+        } else {
+            // drawn and dropped: the layers built after it (the denoiser) start from the same
+            // seeded values whether or not the method has a keypose head
+            let _ = GhostHead::new(&nn::VarStore::new(root.device()).root(), cfg);
+            None
+        };
         Act3d {
             rotary: Rotary3d { dim: f, position_scale: cfg.rotary_position_scale },
-            backbone: Trunk::new(root / "backbone", &cfg.backbone),
-            fpn: Fpn::new(root / "fpn", &Trunk::channels(&cfg.backbone), f),
-            proprio1: nn::linear(root / "proprio" / "0", 8, f, Default::default()),
-            proprio2: nn::linear(root / "proprio" / "1", f, f, Default::default()),
-            instruction: nn::linear(root / "instruction", cfg.instruction_dim, f, Default::default()),
-            stages: (0..3).map(|i| GhostStage::new(root / "ghost_stages" / i, cfg)).collect(),
-            head1: nn::linear(root / "rotation_gripper" / "0", f, f, Default::default()),
-            head2: nn::linear(root / "rotation_gripper" / "1", f, 5, Default::default()),
+            backbone,
+            fpn,
+            proprio1,
+            proprio2,
+            instruction,
+            head,
             ncam: cfg.cameras.len() as i64,
             coarse_stride: cfg.coarse_stride,
             fine_tokens: cfg.ghost.fine_tokens,
             ball_radii: cfg.ghost.ball_diameters.map(|d| d / 2.0),
             label_temperatures: cfg.ghost.label_temperatures,
         }
+    }
+
+    fn head(&self) -> &GhostHead {
+        self.head.as_ref().expect("keyposes are predicted only for methods with a keypose head (Config::has_keypose_head)")
     }
 
     /// Encode a batch once per macro step: visual tokens with their lifted xyz, proprio and
@@ -347,12 +385,13 @@ impl Act3d {
                 scene.context(&self.fine_features(scene, &idx), &x, &v)
             }
         };
-        self.stages[i].forward(&self.rotary, ghosts, &scene.proprio_xyz, ctx)
+        self.head().stages[i].forward(&self.rotary, ghosts, &scene.proprio_xyz, ctx)
     }
 
     /// (quaternion (B, 4), gripper logit (B,)) from the last stage's query features.
     fn rotation_gripper(&self, query: &Tensor) -> (Tensor, Tensor) {
-        let out = self.head2.forward(&self.head1.forward(query).relu());
+        let head = self.head();
+        let out = head.head2.forward(&head.head1.forward(query).relu());
         (canonical_quaternion(&out.narrow(1, 0, 4)), out.select(1, 4))
     }
 

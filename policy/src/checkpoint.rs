@@ -7,17 +7,37 @@
 //! files are written as `*.next` and fsynced, `config.next.json` last; then each is renamed
 //! into place. On load, a complete journal (`config.next.json` present) is finished and an
 //! incomplete one (no `config.next.json`) is discarded, leaving the previous checkpoint.
+//!
+//! Tensor names (format 2): `encoder.*` (image trunk, FPN, proprio and instruction
+//! projections), `keypose.*` (ghost stages, rotation + gripper MLP; only methods with a
+//! keypose head) and `diffuser.*` (the trajectory denoiser). Format 1 (checkpoints written
+//! before 2026-12-20) kept the encoder's and the keypose head's tensors at the root
+//! (`backbone.*`, `fpn.*`, `proprio.*`, `instruction.*`, `ghost_stages.*`,
+//! `rotation_gripper.*`), and its openloop_diffusion checkpoints carried a keypose head they
+//! never trained. Both formats load: `read_weights` gives a file's tensors under format-2
+//! names (dropping those untrained heads), and the next save of a resumed run writes format 2.
 
+use std::collections::BTreeMap;
 use std::io::Write;
 use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
+use tch::{nn, Tensor};
 
 use crate::workspace::Workspace;
 use crate::config::Config;
 use crate::error::PolicyError;
 
-pub const FORMAT: u32 = 1;
+pub const FORMAT: u32 = 2;
+/// The formats this build reads (see the module docs).
+pub const READABLE: [u32; 2] = [1, 2];
+/// The top-level groups of tensor names (format 2).
+pub const ENCODER: &str = "encoder";
+pub const KEYPOSE: &str = "keypose";
+pub const DIFFUSER: &str = "diffuser";
+/// Format 1's top-level names of the encoder's and of the keypose head's tensors.
+const FORMAT1_ENCODER: [&str; 4] = ["backbone", "fpn", "proprio", "instruction"];
+const FORMAT1_KEYPOSE: [&str; 2] = ["ghost_stages", "rotation_gripper"];
 pub const WEIGHTS: &str = "model.safetensors";
 pub const OPTIMIZER: &str = "optimizer.safetensors";
 pub const META: &str = "config.json";
@@ -142,8 +162,12 @@ pub fn load_meta(dir: &Path) -> Result<CheckpointMeta, PolicyError> {
         .map_err(|e| PolicyError::Checkpoint(format!("{}: cannot read ({e}); a checkpoint folder holds {META} and {WEIGHTS}", path.display())))?;
     let meta: CheckpointMeta =
         serde_json::from_str(&text).map_err(|e| PolicyError::Checkpoint(format!("{}: not a checkpoint config ({e})", path.display())))?;
-    if meta.format != FORMAT {
-        return Err(PolicyError::Checkpoint(format!("{}: format {} (this build reads {FORMAT})", path.display(), meta.format)));
+    if !READABLE.contains(&meta.format) {
+        return Err(PolicyError::Checkpoint(format!(
+            "{}: format {} (this build reads formats {READABLE:?}): written by a newer build of chained_policy; load it with that build",
+            path.display(),
+            meta.format
+        )));
     }
     meta.config.validate().map_err(|e| PolicyError::Checkpoint(format!("{}: {e}", path.display())))?;
     meta.workspace.validate().map_err(|e| PolicyError::Checkpoint(format!("{}: workspace {e}", path.display())))?;
@@ -168,4 +192,70 @@ pub fn weights_path(dir: &Path) -> PathBuf {
 
 pub fn optimizer_path(dir: &Path) -> PathBuf {
     dir.join(OPTIMIZER)
+}
+
+/// The format-2 name of a tensor that a checkpoint of `format` names `name`; None for the
+/// untrained keypose head of a format-1 checkpoint of a method without one.
+pub fn current_name(format: u32, name: &str, has_keypose_head: bool) -> Option<String> {
+    if format >= 2 {
+        return Some(name.to_string());
+    }
+    let group = name.split('.').next().unwrap_or_default();
+    if FORMAT1_ENCODER.contains(&group) {
+        Some(format!("{ENCODER}.{name}"))
+    } else if FORMAT1_KEYPOSE.contains(&group) {
+        has_keypose_head.then(|| format!("{KEYPOSE}.{name}"))
+    } else {
+        Some(name.to_string())
+    }
+}
+
+/// The tensors of a checkpoint's safetensors file (weights, or the optimizer's moments
+/// `m.NAME` / `v.NAME` with its `step`), under format-2 names.
+pub fn read_tensors(path: &Path, format: u32, has_keypose_head: bool) -> Result<BTreeMap<String, Tensor>, PolicyError> {
+    let tensors = Tensor::read_safetensors(path).map_err(|e| PolicyError::Checkpoint(format!("{}: cannot read ({e})", path.display())))?;
+    Ok(tensors
+        .into_iter()
+        .filter_map(|(name, t)| {
+            let renamed = match name.split_once('.') {
+                Some((moment @ ("m" | "v"), var)) if path.file_name() == Some(OPTIMIZER.as_ref()) => {
+                    current_name(format, var, has_keypose_head).map(|n| format!("{moment}.{n}"))
+                }
+                _ => current_name(format, &name, has_keypose_head),
+            };
+            renamed.map(|n| (n, t))
+        })
+        .collect())
+}
+
+/// What `copy_into` did not match: variables of the network the tensors lack, and tensors
+/// no variable has.
+#[derive(Debug, Default)]
+pub struct Unmatched {
+    pub missing: Vec<String>,
+    pub extra: Vec<String>,
+}
+
+/// Copy `tensors` into the variables of `vs` of the same name (a shape that differs is an
+/// error, naming the tensor); returns what did not match.
+pub fn copy_into(vs: &nn::VarStore, tensors: &BTreeMap<String, Tensor>) -> Result<Unmatched, PolicyError> {
+    let vars = vs.variables();
+    let mut unmatched = Unmatched::default();
+    tch::no_grad(|| -> Result<(), PolicyError> {
+        for (name, var) in &vars {
+            match tensors.get(name) {
+                None => unmatched.missing.push(name.clone()),
+                Some(t) if t.size() != var.size() => {
+                    return Err(PolicyError::Checkpoint(format!("tensor {name}: shape {:?}, the config's network has {:?}", t.size(), var.size())))
+                }
+                Some(t) => {
+                    var.shallow_clone().copy_(t);
+                }
+            }
+        }
+        Ok(())
+    })?;
+    unmatched.extra = tensors.keys().filter(|n| !vars.contains_key(*n)).cloned().collect();
+    unmatched.missing.sort();
+    Ok(unmatched)
 }

@@ -217,7 +217,7 @@ impl Policy {
         tch::manual_seed(config.training.seed as i64);
         let vs = nn::VarStore::new(device);
         let model = Act3d::new(&vs.root(), &config);
-        let diffuser = config.has_diffuser().then(|| Denoiser::new(&(vs.root() / "diffuser"), &config));
+        let diffuser = config.has_diffuser().then(|| Denoiser::new(&(vs.root() / checkpoint::DIFFUSER), &config));
         let inference_points = config.ghost.inference_points;
         let seed = config.training.seed;
         let meta = CheckpointMeta {
@@ -238,21 +238,26 @@ impl Policy {
         let meta = checkpoint::load_meta(dir)?;
         let mut policy = Policy::untrained(meta.config.clone(), meta.workspace, default_device())?;
         let file = checkpoint::weights_path(dir);
-        policy.vs.load(&file).map_err(|e| {
-            PolicyError::Checkpoint(format!("{}: weights do not fit the config's architecture ({e})", dir.display()))
-        })?;
-        // vs.load ignores tensors the network lacks: a file with more (e.g. another method's
-        // weights copied into this folder) is not this checkpoint's
-        let names: std::collections::BTreeSet<String> = policy.vs.variables().into_keys().collect();
-        let extra: Vec<String> = Tensor::read_safetensors(&file)?.into_iter().map(|(n, _)| n).filter(|n| !names.contains(n)).collect();
-        if !extra.is_empty() {
+        let tensors = checkpoint::read_tensors(&file, meta.format, meta.config.has_keypose_head())?;
+        let fit = |e: PolicyError| PolicyError::Checkpoint(format!("{}: weights do not fit the config's architecture ({e})", dir.display()));
+        let unmatched = checkpoint::copy_into(&policy.vs, &tensors).map_err(fit)?;
+        // a file with tensors the network lacks (e.g. another method's weights copied into
+        // this folder) is not this checkpoint's
+        if !unmatched.extra.is_empty() {
             return Err(PolicyError::Checkpoint(format!(
                 "{}: holds {} tensors a {} network does not have (e.g. {:?}): the weights are another method's",
                 file.display(),
-                extra.len(),
+                unmatched.extra.len(),
                 policy.config().method,
-                &extra[..extra.len().min(3)]
+                &unmatched.extra[..unmatched.extra.len().min(3)]
             )));
+        }
+        if !unmatched.missing.is_empty() {
+            return Err(fit(PolicyError::Checkpoint(format!(
+                "it lacks {} of the network's tensors, e.g. {:?}",
+                unmatched.missing.len(),
+                &unmatched.missing[..unmatched.missing.len().min(3)]
+            ))));
         }
         policy.meta = meta;
         Ok(policy)
@@ -614,6 +619,52 @@ mod tests {
         let e = Policy::load(&dir).err().unwrap().to_string();
         assert!(e.contains("CRC32"), "{e}");
         assert!(Policy::load(Path::new("/nonexistent/ckpt")).err().unwrap().to_string().contains("harness train"));
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+
+    /// A format-1 checkpoint of `p` (crate::checkpoint's module docs): the encoder's and the
+    /// keypose head's tensors at the root, and for a method without a keypose head the
+    /// untrained head that format carried (`extra_head`: an act3d_planner policy's).
+    fn save_format1(p: &Policy, dir: &Path, extra_head: Option<&Policy>) {
+        let root_name = |n: &str| n.strip_prefix("encoder.").or_else(|| n.strip_prefix("keypose.")).unwrap_or(n).to_string();
+        let mut named: Vec<(String, Tensor)> = p.vs.variables().into_iter().map(|(n, t)| (root_name(&n), t)).collect();
+        if let Some(h) = extra_head {
+            named.extend(h.vs.variables().into_iter().filter(|(n, _)| n.starts_with("keypose.")).map(|(n, t)| (root_name(&n), t)));
+        }
+        let mut meta = p.meta.clone();
+        meta.format = 1;
+        checkpoint::save(dir, &mut meta, |w, _o| Ok(Tensor::write_safetensors(&named, w)?)).unwrap();
+    }
+
+    #[test]
+    fn format_1_checkpoints_load_under_the_current_names_and_act_alike() {
+        let head = Policy::untrained(tiny(), ws(), Device::Cpu).unwrap();
+        for method in ["act3d_planner", "chained_diffuser", "openloop_diffusion"] {
+            let dir = std::env::temp_dir().join(format!("ckpt-format1-{method}-{}", std::process::id()));
+            let _ = std::fs::remove_dir_all(&dir);
+            let cfg = Config::preset("smoke", method).unwrap();
+            let p = Policy::untrained(cfg.clone(), ws(), Device::Cpu).unwrap();
+            let names: Vec<String> = p.vs.variables().into_keys().collect();
+            assert!(names.iter().all(|n| ["encoder.", "keypose.", "diffuser."].iter().any(|g| n.starts_with(g))), "{names:?}");
+            assert_eq!(names.iter().any(|n| n.starts_with("keypose.")), method != "openloop_diffusion", "{method}: a keypose head only where it trains");
+            save_format1(&p, &dir, (method == "openloop_diffusion").then_some(&head));
+            let q = Policy::load(&dir).unwrap();
+            assert_eq!(variables(&p.vs), variables(&q.vs), "{method}");
+            let o = synthetic_observation(&cfg);
+            p.reseed(3);
+            q.reseed(3);
+            let (a, b) = (p.act(&o).unwrap(), q.act(&o).unwrap());
+            assert_eq!((a.position, a.quaternion, a.gripper), (b.position, b.quaternion, b.gripper), "{method}");
+            assert_eq!(a.segment, b.segment, "{method}");
+            let _ = std::fs::remove_dir_all(&dir);
+        }
+        // a format this build does not know is named
+        let dir = std::env::temp_dir().join(format!("ckpt-format9-{}", std::process::id()));
+        let mut meta = head.meta.clone();
+        meta.format = 9;
+        checkpoint::save(&dir, &mut meta, |w, _o| Ok(head.vs.save(w)?)).unwrap();
+        let e = Policy::load(&dir).err().unwrap().to_string();
+        assert!(e.contains("format 9") && e.contains("newer build"), "{e}");
         let _ = std::fs::remove_dir_all(&dir);
     }
 

@@ -21,7 +21,7 @@ pub fn backbone_features(cfg: &Config, weights: Option<&Path>, images: &Tensor, 
     }
     tch::manual_seed(seed);
     let vs = nn::VarStore::new(Device::Cpu);
-    let trunk = Trunk::new(vs.root() / "backbone", &cfg.backbone);
+    let trunk = Trunk::new(vs.root() / crate::checkpoint::ENCODER / "backbone", &cfg.backbone);
     if let Some(path) = weights {
         crate::train::load_backbone(&vs, path)?;
     }
@@ -33,9 +33,9 @@ pub fn backbone_features(cfg: &Config, weights: Option<&Path>, images: &Tensor, 
 /// `backbone.` prefix): the layout a converted weights file must have.
 pub fn backbone_layout(cfg: &Config) -> Vec<(String, Vec<i64>)> {
     let vs = nn::VarStore::new(Device::Cpu);
-    let _trunk = Trunk::new(vs.root() / "backbone", &cfg.backbone);
+    let _trunk = Trunk::new(vs.root() / crate::checkpoint::ENCODER / "backbone", &cfg.backbone);
     let mut out: Vec<(String, Vec<i64>)> =
-        vs.variables().into_iter().map(|(n, t)| (n.strip_prefix("backbone.").unwrap_or(&n).to_string(), t.size())).collect();
+        vs.variables().into_iter().map(|(n, t)| (n.strip_prefix(crate::train::BACKBONE_SLOT).unwrap_or(&n).to_string(), t.size())).collect();
     out.sort();
     out
 }

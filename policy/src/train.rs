@@ -115,8 +115,9 @@ impl AdamW {
         Ok(Tensor::write_safetensors(&named, path)?)
     }
 
-    fn load(&mut self, path: &Path) -> Result<(), PolicyError> {
-        let tensors: BTreeMap<String, Tensor> = Tensor::read_safetensors(path)?.into_iter().collect();
+    /// The moments and step of a checkpoint's optimizer file (`tensors`: its contents under
+    /// format-2 names, crate::checkpoint::read_tensors; `path` names it in errors).
+    fn load(&mut self, tensors: &BTreeMap<String, Tensor>, path: &Path) -> Result<(), PolicyError> {
         let missing = |n: &str| PolicyError::Checkpoint(format!("{}: no tensor '{n}'", path.display()));
         self.step = tensors.get("step").ok_or_else(|| missing("step"))?.int64_value(&[0]);
         tch::no_grad(|| -> Result<(), PolicyError> {
@@ -129,8 +130,10 @@ impl AdamW {
     }
 }
 
-/// Load a pretrained backbone into the `backbone.` slot: tensor names with or without the
-/// `backbone.` prefix; every backbone variable must be present with its shape.
+/// Load a pretrained backbone into the backbone slot (the variables `encoder.backbone.*`)
+/// from a weights file whose tensor names carry the prefix `backbone.` or none (as
+/// scripts/convert_clip_weights.py writes them); every backbone variable must be present
+/// with its shape.
 pub fn load_backbone(vs: &nn::VarStore, path: &Path) -> Result<(), PolicyError> {
     let file: BTreeMap<String, Tensor> = Tensor::read_safetensors(path)
         .map_err(|e| PolicyError::Checkpoint(format!("{}: cannot read backbone weights ({e})", path.display())))?
@@ -141,8 +144,8 @@ pub fn load_backbone(vs: &nn::VarStore, path: &Path) -> Result<(), PolicyError> 
     let mut problems = Vec::new();
     let mut matched = 0;
     tch::no_grad(|| {
-        for (name, var) in vars.iter().filter(|(n, _)| n.starts_with("backbone.")) {
-            let key = &name["backbone.".len()..];
+        for (name, var) in vars.iter().filter(|(n, _)| n.starts_with(BACKBONE_SLOT)) {
+            let key = &name[BACKBONE_SLOT.len()..];
             match file.get(key) {
                 None => problems.push(format!("missing '{key}' {:?}", var.size())),
                 Some(t) if t.size() != var.size() => problems.push(format!("'{key}': shape {:?}, expected {:?}", t.size(), var.size())),
@@ -233,8 +236,9 @@ fn init_from_keypose_checkpoint(policy: &mut Policy, dir: &Path, cfg: &Config, i
     if meta.data.as_ref().map(|d| &d.hash) != Some(&info.hash) {
         return Err(PolicyError::Checkpoint(format!("{}: was trained on other demos; reuse a keypose checkpoint of the same demos", dir.display())));
     }
-    let missing = policy.vs.load_partial(checkpoint::weights_path(dir))?;
-    if missing.iter().any(|n| !n.starts_with("diffuser.")) {
+    let tensors = checkpoint::read_tensors(&checkpoint::weights_path(dir), meta.format, true)?;
+    let missing: Vec<String> = checkpoint::copy_into(&policy.vs, &tensors)?.missing.into_iter().filter(|n| !is_denoiser(n)).collect();
+    if !missing.is_empty() {
         return Err(PolicyError::Checkpoint(format!("{}: lacks keypose tensors {:?}", dir.display(), &missing[..missing.len().min(5)])));
     }
     Ok(dir.display().to_string())
@@ -445,6 +449,14 @@ impl DenoiserSet {
     }
 }
 
+/// The variables of the backbone slot (what a pretrained trunk loads into, and what
+/// `backbone.frozen` freezes).
+pub const BACKBONE_SLOT: &str = "encoder.backbone.";
+
+fn is_denoiser(name: &str) -> bool {
+    name.split('.').next() == Some(checkpoint::DIFFUSER)
+}
+
 /// The variables whose names `frozen` accepts get no gradient, so the optimizer (built
 /// after) holds none of their state.
 fn freeze_where(policy: &Policy, frozen: impl Fn(&str) -> bool) {
@@ -458,7 +470,7 @@ fn freeze_where(policy: &Policy, frozen: impl Fn(&str) -> bool) {
 /// Only the denoiser's weights train (`training.denoiser_only`): the encoder and the
 /// keypose head are frozen.
 fn freeze_all_but_the_denoiser(policy: &Policy) {
-    freeze_where(policy, |name| !name.starts_with("diffuser."));
+    freeze_where(policy, |name| !is_denoiser(name));
 }
 
 /// A freshly initialised policy for training `cfg`: with the pretrained backbone if the
@@ -469,7 +481,7 @@ fn initial_policy(cfg: &Config, workspace: Workspace) -> Result<Policy, PolicyEr
         load_backbone(&policy.vs, Path::new(path))?;
     }
     if cfg.backbone.frozen {
-        freeze_where(&policy, |name| name.starts_with("backbone."));
+        freeze_where(&policy, |name| name.starts_with(BACKBONE_SLOT));
     }
     Ok(policy)
 }
@@ -818,8 +830,13 @@ pub fn train(
                 info.hash
             )));
         }
-        policy.vs.load(checkpoint::weights_path(out_dir))?;
-        opt.load(&checkpoint::optimizer_path(out_dir))?;
+        let has_head = cfg.has_keypose_head();
+        let unmatched = checkpoint::copy_into(&policy.vs, &checkpoint::read_tensors(&checkpoint::weights_path(out_dir), meta.format, has_head)?)?;
+        if !unmatched.missing.is_empty() {
+            return Err(PolicyError::Checkpoint(format!("{}: lacks tensors {:?}", out_dir.display(), &unmatched.missing[..unmatched.missing.len().min(5)])));
+        }
+        let opt_path = checkpoint::optimizer_path(out_dir);
+        opt.load(&checkpoint::read_tensors(&opt_path, meta.format, has_head)?, &opt_path)?;
         start_step = meta.steps_done;
         init_from = meta.init_from.clone();
     }
