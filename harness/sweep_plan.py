@@ -15,6 +15,7 @@ The spec is TOML:
     out = "runs/sweep/smoke"         # demos/, checkpoints/, results.sqlite, sweep.log
     workers = 2
     steps = { act3d_planner = 20 }   # optional: training steps per method
+    task_steps = { close_door = { act3d_planner = 40 } }  # optional: a task's own steps for some methods
     demo_perturbation = { posture_std = 0.3, position_std = 0.02, rotation_std_deg = 5.0 }
                                      # optional: DART-style demos (tasks.expert.Perturbation)
     demo_keyframe_views = { count = 3 }  # optional: perturbed keypose samples (harness.demos.KeyframeViews)
@@ -89,6 +90,8 @@ class Spec:
     out: str
     workers: int = 1
     steps: dict = dataclasses.field(default_factory=dict)
+    # a task's own training steps for some methods, over `steps`: { TASK = { METHOD = N } }
+    task_steps: dict = dataclasses.field(default_factory=dict)
     seed_start: int | None = None
     # macro steps per evaluation episode (default: the task's budget); the smoke preset
     # caps it so a pipeline check stays short
@@ -104,6 +107,11 @@ class Spec:
     # config overrides for one method's training jobs, applied after train_overrides,
     # e.g. { chained_diffuser = { "training.denoiser_only" = true } }
     method_overrides: dict = dataclasses.field(default_factory=dict)
+
+    def steps_for(self, task: str, method: str) -> int | None:
+        """Training steps of `method` on `task`: the task's own, else the method's, else the
+        preset's (None)."""
+        return self.task_steps.get(task, {}).get(method, self.steps.get(method))
 
     def overrides_for(self, method: str) -> dict:
         """The config overrides of `method`'s training jobs: train_overrides, then its own."""
@@ -133,6 +141,11 @@ class Spec:
         from tasks.expert import Perturbation
 
         learned = [m for m in spec.methods if m != "expert"]
+        for task, steps in spec.task_steps.items():
+            if task not in spec.tasks or not isinstance(steps, dict) or any(
+                    m not in learned or not isinstance(n, int) or isinstance(n, bool) or n <= 0 for m, n in steps.items()):
+                raise ValueError(f"{path}: task_steps.{task}: expected a table of positive training steps per learned method "
+                                 f"({', '.join(learned)}) for one of the spec's tasks")
         for method, overrides in spec.method_overrides.items():
             if method not in learned or not isinstance(overrides, dict):
                 raise ValueError(f"{path}: method_overrides.{method}: expected a table of config overrides for one of "
@@ -197,7 +210,7 @@ def plan(spec: Spec) -> list[Job]:
                     after.append(train_job_name(task, "act3d_planner", seed))
                 jobs.append(Job("train", train_job_name(task, method, seed),
                                 {"task": task, "method": method, "preset": spec.preset, "seed": seed, "demos": demos,
-                                 "out": checkpoint_dir(out, task, method, seed), "steps": spec.steps.get(method),
+                                 "out": checkpoint_dir(out, task, method, seed), "steps": spec.steps_for(task, method),
                                  "init_from": init_from, "overrides": spec.overrides_for(method)}, after))
         from tasks import registry
 
@@ -305,7 +318,7 @@ def plan_ablation(ab: Ablation) -> list[Job]:
                 after = f"train {task} {arm}"
                 jobs.append(Job("train", after, {"task": task, "method": ab.method, "preset": base.preset, "seed": seed,
                                                  "demos": str(Path(base.out) / "demos" / task), "out": ckpt,
-                                                 "steps": ab.steps or base.steps.get(ab.method), "init_from": init_from,
+                                                 "steps": ab.steps or base.steps_for(task, ab.method), "init_from": init_from,
                                                  "overrides": {**base.overrides_for(ab.method), ab.factor: value}}, deps))
             jobs.append(Job("eval", f"eval {task} {arm} {ab.camera}",
                             {"task": task, "method": ab.method, "checkpoint": ckpt, "episodes": ab.episodes,

@@ -147,6 +147,20 @@ def test_spec_demo_settings_and_train_overrides_are_checked_and_reach_their_jobs
             sweep_plan.load(spec)
 
 
+def test_task_steps_override_a_methods_steps_on_their_task_only(tmp_path):
+    spec = _write(tmp_path, "ts.toml", BASE.replace('tasks = ["close_door"]', 'tasks = ["close_door", "open_box"]')
+                  .format(out=tmp_path / "ts") + "task_steps = { open_box = { act3d_planner = 30 } }\n")
+    steps = {(j.args["task"], j.args["method"]): j.args["steps"] for j in sweep_plan.plan(sweep_plan.load(spec)) if j.kind == "train"}
+    assert steps == {("close_door", "act3d_planner"): 10, ("close_door", "chained_diffuser"): 5,
+                     ("open_box", "act3d_planner"): 30, ("open_box", "chained_diffuser"): 5}
+    for body, message in {"task_steps = { wipe_desk = { act3d_planner = 30 } }": "task_steps.wipe_desk",
+                          "task_steps = { close_door = { expert = 30 } }": "learned method",
+                          "task_steps = { close_door = { act3d_planner = 0 } }": "positive"}.items():
+        spec = _write(tmp_path, "bad.toml", BASE.format(out=tmp_path / "bad") + body + "\n")
+        with pytest.raises(ValueError, match=message):
+            sweep_plan.load(spec)
+
+
 def test_demos_recorded_with_other_perturbation_settings_are_refused(tmp_path):
     """A demo folder is one dataset: recording perturbed demos into a folder of plain ones
     (which a rerun would skip as complete) is refused, naming the file, before any work."""
