@@ -240,13 +240,15 @@ pub fn canonical_quaternion(raw: &Tensor) -> Tensor {
     q * sign.unsqueeze(-1)
 }
 
-/// The ghost-point head: three attention stages and the rotation + gripper MLP
-/// (checkpoint tensors `keypose.*`). Only methods with a keypose head have one.
+/// The ghost-point head: three attention stages, the rotation + gripper MLP and the
+/// visual-instruction attention the stages share (`ghost.language_layers`; checkpoint
+/// tensors `keypose.*`). Only methods with a keypose head have one.
 #[derive(Debug)]
 struct GhostHead {
     stages: Vec<GhostStage>,
     head1: nn::Linear,
     head2: nn::Linear,
+    language: Vec<CrossBlock>,
 }
 
 impl GhostHead {
@@ -256,6 +258,8 @@ impl GhostHead {
             stages: (0..3).map(|i| GhostStage::new(p / "ghost_stages" / i, cfg)).collect(),
             head1: nn::linear(p / "rotation_gripper" / "0", f, f, Default::default()),
             head2: nn::linear(p / "rotation_gripper" / "1", f, 5, Default::default()),
+            // built last: without these layers every other starts from the same draws
+            language: (0..cfg.ghost.language_layers).map(|i| CrossBlock::new(p / "language" / i, f, cfg.num_heads)).collect(),
         }
     }
 }
@@ -377,12 +381,24 @@ impl Act3d {
         self.fpn.fine_at(&gather_rows(&scene.fine_s2, idx), &gather_rows(&scene.fine_p4, &parent))
     }
 
+    /// Visual tokens (B, n, F) after attending to the instruction (`ghost.language_layers`;
+    /// neither side has a position); unchanged without those layers.
+    pub(crate) fn read_against_instruction(&self, visual: Tensor, scene: &Scene) -> Tensor {
+        let layers = &self.head().language;
+        if layers.is_empty() {
+            return visual;
+        }
+        let none = self.rotary.unpositioned(visual.device());
+        let instruction = Tokens { features: &scene.instruction, rotary: &none, mask: Some(&scene.instruction_mask) };
+        layers.iter().fold(visual, |x, block| block.forward(&Tokens { features: &x, rotary: &none, mask: None }, &instruction))
+    }
+
     fn stage(&self, i: usize, scene: &Scene, ghosts: &Tensor, centre: Option<&Tensor>) -> (Tensor, Tensor) {
         let ctx = match centre {
-            None => scene.context(&scene.coarse, &scene.coarse_xyz, &scene.coarse_valid),
+            None => scene.context(&self.read_against_instruction(scene.coarse.shallow_clone(), scene), &scene.coarse_xyz, &scene.coarse_valid),
             Some(c) => {
                 let (idx, x, v) = scene.nearest_fine(c, self.fine_tokens);
-                scene.context(&self.fine_features(scene, &idx), &x, &v)
+                scene.context(&self.read_against_instruction(self.fine_features(scene, &idx), scene), &x, &v)
             }
         };
         self.head().stages[i].forward(&self.rotary, ghosts, &scene.proprio_xyz, ctx)

@@ -28,6 +28,11 @@ impl Rotary3d {
         (angles.cos(), angles.sin())
     }
 
+    /// The encoding of tokens without a position (no rotation), broadcasting over (B, N).
+    pub fn unpositioned(&self, device: tch::Device) -> (Tensor, Tensor) {
+        (Tensor::ones([1, 1, self.dim], (Kind::Float, device)), Tensor::zeros([1, 1, self.dim], (Kind::Float, device)))
+    }
+
     /// Rotate channel pairs of x (B, N, F) by the encoded angles.
     pub fn apply(x: &Tensor, cos_sin: &(Tensor, Tensor)) -> Tensor {
         let size = x.size();

@@ -131,6 +131,13 @@ pub struct GhostConfig {
     pub label_temperatures: [f64; 3],
     /// Fine tokens nearest the previous prediction that stages 2-3 attend to.
     pub fine_tokens: i64,
+    /// Layers in which the visual tokens of each stage's context first cross-attend to the
+    /// instruction tokens (no positions), so that what a token shows can be read against
+    /// what the instruction names before the ghost points attend to it: the public Act3D
+    /// code's visual-instruction attention (`vis_ins_attn`, 2 layers, shared by the stages).
+    /// 0: none (the presets; checkpoints written before this field read 0).
+    #[serde(default)]
+    pub language_layers: i64,
 }
 
 /// The local trajectory diffuser (MODEL.md, "Local trajectory diffuser"); also the network
@@ -371,6 +378,7 @@ impl Config {
                 ball_diameters: [0.16, 0.04],
                 label_temperatures: [0.01, 0.01, 0.0025],
                 fine_tokens: 512,
+                language_layers: 0,
             },
             diffuser: None,
             training: TrainConfig {
@@ -465,6 +473,7 @@ impl Config {
             ("embedding_dim".into(), self.embedding_dim, limits::WIDTH),
             ("num_heads".into(), self.num_heads, limits::WIDTH),
             ("num_layers".into(), self.num_layers, limits::LAYERS),
+            ("ghost.language_layers".into(), self.ghost.language_layers, limits::LAYERS),
             ("instruction_tokens".into(), self.instruction_tokens, limits::TOKENS),
             ("instruction_dim".into(), self.instruction_dim, limits::WIDTH),
             ("ghost.fine_tokens".into(), g.fine_tokens, limits::TOKENS),
@@ -542,6 +551,9 @@ impl Config {
         }
         if g.label_temperatures.iter().any(|t| !(t.is_finite() && *t > 0.0)) {
             return err(format!("ghost.label_temperatures: must be positive, got {:?}", g.label_temperatures));
+        }
+        if g.language_layers < 0 {
+            return err(format!("ghost.language_layers: must be 0 (none) or more, got {}", g.language_layers));
         }
         if g.fine_tokens <= 0 {
             return err(format!("ghost.fine_tokens: must be positive, got {}", g.fine_tokens));

@@ -770,6 +770,33 @@ mod tests {
     }
 
     #[test]
+    fn language_layers_make_the_visual_tokens_read_the_instruction() {
+        let mut cfg = tiny();
+        let o = synthetic_observation(&cfg);
+        let mut other = o.clone();
+        other.instruction = (0..32 * 384).map(|i| ((i % 7) as f32 - 3.0) * 0.1).collect();
+        let plain = Policy::untrained(cfg.clone(), ws(), Device::Cpu).unwrap();
+        let scene = plain.model.encode(&batch(&[&o], Device::Cpu));
+        let same = plain.model.read_against_instruction(scene.coarse.shallow_clone(), &scene);
+        assert!(same.equal(&scene.coarse), "no language layers: the visual tokens pass as they are");
+        cfg.ghost.language_layers = 2;
+        let p = Policy::untrained(cfg.clone(), ws(), Device::Cpu).unwrap();
+        let names: Vec<String> = p.vs.variables().into_keys().filter(|n| n.starts_with("keypose.language.")).collect();
+        assert!(names.iter().any(|n| n.starts_with("keypose.language.1.")) && !names.iter().any(|n| n.starts_with("keypose.language.2.")), "{names:?}");
+        let read = |obs: &Observation| {
+            let scene = p.model.encode(&batch(&[obs], Device::Cpu));
+            p.model.read_against_instruction(scene.coarse.shallow_clone(), &scene)
+        };
+        let (a, b) = (read(&o), read(&other));
+        assert_eq!(a.size(), scene.coarse.size());
+        assert!(crate::test_util::max_abs(&(&a - &b)) > 1e-3, "the visual tokens do not depend on the instruction");
+        let act = p.act(&o).unwrap();
+        assert!(ws().contains(act.position));
+        cfg.ghost.language_layers = -1;
+        assert!(cfg.validate().unwrap_err().to_string().contains("ghost.language_layers"));
+    }
+
+    #[test]
     fn a_keypose_only_sample_leaves_the_segment_loss_untouched() {
         // weights 0 (a keyframe view's sample): its segment does not enter the denoiser's loss
         let cfg = Config::preset("smoke", "chained_diffuser").unwrap();
