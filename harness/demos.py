@@ -354,7 +354,7 @@ def record(task: str, episodes: int, out_dir: Path, seed_start: int | None = Non
               "keyframe_views": None if views is None else views.settings()}
     cls = registry.task_class(task)
     seed_start = registry.TRAIN_SEED_START if seed_start is None else seed_start
-    resolution = resolution or rig.RESOLUTIONS["cpu"]
+    resolution = resolution or rig.DEFAULT_RESOLUTION
     out_dir.mkdir(parents=True, exist_ok=True)
     for stale in out_dir.glob(f"{task}_*{PARTIAL_SUFFIX}"):
         stale.unlink()  # left by a killed run: never complete, redo it

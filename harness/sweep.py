@@ -37,7 +37,7 @@ def run_job(job: Job) -> dict:
 
         from tasks.expert import Perturbation
 
-        outcomes = demos.record(a["task"], a["episodes"], Path(a["out"]), progress=False,
+        outcomes = demos.record(a["task"], a["episodes"], Path(a["out"]), resolution=a.get("resolution"), progress=False,
                                 perturbation=Perturbation(**a.get("perturbation", {})),
                                 views=demos.KeyframeViews(**a.get("keyframe_views", {})))
         failed = [o for o in outcomes if o.status == "failed"]

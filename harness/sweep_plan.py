@@ -191,14 +191,17 @@ def train_job_name(task: str, method: str, seed: int) -> str:
 
 
 def plan(spec: Spec) -> list[Job]:
+    import chained_policy as cp
+
     out = Path(spec.out)
     jobs = []
     learned = [m for m in spec.methods if m != "expert"]
+    resolution = cp.default_config(spec.preset)["image_size"]  # the demos' images: the preset's
     for task in spec.tasks:
         demos = str(out / "demos" / task)
         if learned:
             jobs.append(Job("demos", f"demos {task}", {"task": task, "episodes": spec.demos, "out": demos,
-                                                       "perturbation": spec.demo_perturbation,
+                                                       "resolution": resolution, "perturbation": spec.demo_perturbation,
                                                        "keyframe_views": spec.demo_keyframe_views}, []))
         for seed in spec.train_seeds:
             for method in learned:

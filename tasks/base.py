@@ -38,7 +38,7 @@ class RigTask(BaseEnv):
 
     Keyword arguments beyond ManiSkill's:
 
-    resolution: square image size of every rig camera (rig.RESOLUTIONS per preset).
+    resolution: square image size of every rig camera (a policy's config image_size).
     camera_perturb_seed: if set, the shoulder cameras are turned as in paper Table 4,
         by angles drawn from this seed (the harness passes the episode seed).
     cameras: which rig cameras to render (default: all four).
@@ -59,7 +59,7 @@ class RigTask(BaseEnv):
         self,
         *args,
         robot_uids="panda",
-        resolution: int = rig.RESOLUTIONS["cpu"],
+        resolution: int = rig.DEFAULT_RESOLUTION,
         camera_perturb_seed: int | None = None,
         cameras=rig.CAMERA_NAMES,
         **kwargs,

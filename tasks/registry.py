@@ -71,7 +71,7 @@ def make_env(task: str, obs_mode: str = "none", resolution: int | None = None, c
     return gym.make(
         env_id(task),
         obs_mode=obs_mode,
-        resolution=resolution or rig.RESOLUTIONS["cpu"],
+        resolution=resolution or rig.DEFAULT_RESOLUTION,
         camera_perturb_seed=camera_perturb_seed,
         **kwargs,
     ), cls

@@ -22,7 +22,7 @@ WORKSPACE_LOOK_AT = (0.10, 0.0, 0.05)  # m, what the shoulder cameras look at
 CAMERA_NAMES = ("left_shoulder", "right_shoulder", "wrist", "front")
 SHOULDER_CAMERAS = ("left_shoulder", "right_shoulder")
 
-RESOLUTIONS = {"cpu": 128, "paper": 256}  # square images per preset
+DEFAULT_RESOLUTION = 128  # square images unless a policy asks for others (its config image_size: the cpu preset's)
 FOV = np.deg2rad(60.0)  # vertical field of view of the static cameras
 WRIST_FOV = np.deg2rad(75.0)
 NEAR, FAR = 0.01, 10.0  # m

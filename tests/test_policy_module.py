@@ -93,15 +93,21 @@ def test_the_crate_and_the_harness_name_the_same_methods_and_presets():
     assert tuple(cp.METHODS) == LEARNED_METHODS and tuple(cp.PRESETS) == PRESETS
 
 
-def test_the_harness_defaults_are_the_crate_presets():
+def test_the_harness_defaults_are_the_crate_presets(tmp_path):
     """The Python side keeps its own copies of two preset facts (importing the crate costs
-    seconds, too much for building an env): the rig's image size per preset and the segment
-    length S of demos and expert segments. They must be the crate's."""
+    seconds, too much for building an env): the rig's default image size (the cpu preset's)
+    and the segment length S of demos and expert segments. They must be the crate's; a sweep
+    records its demos at its preset's image size."""
+    from harness import sweep_plan
     from harness.segments import SEGMENT_LENGTH
     from tasks import rig
 
     for preset in cp.PRESETS:
         cfg = cp.default_config(preset, "chained_diffuser")
         assert cfg["diffuser"]["segment_length"] == SEGMENT_LENGTH
-        if preset in rig.RESOLUTIONS:
-            assert cfg["image_size"] == rig.RESOLUTIONS[preset], preset
+        spec = tmp_path / f"{preset}.toml"
+        spec.write_text(f'name = "p"\npreset = "{preset}"\ntasks = ["close_door"]\nmethods = ["act3d_planner"]\ntrain_seeds = [0]\n'
+                        f'episodes = 1\ncameras = ["default"]\ndemos = 1\nout = "{tmp_path / preset}"\n')
+        demos = [j for j in sweep_plan.plan(sweep_plan.Spec.load(spec)) if j.kind == "demos"]
+        assert [j.args["resolution"] for j in demos] == [cfg["image_size"]], preset
+    assert cp.default_config("cpu", "act3d_planner")["image_size"] == rig.DEFAULT_RESOLUTION

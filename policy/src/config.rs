@@ -209,7 +209,7 @@ impl DiffuserConfig {
             Preset::Paper => (120, 6, 4, 100_000),
         };
         DiffuserConfig {
-            segment_length: 50,
+            segment_length: crate::dataset::SEGMENT_LENGTH as i64,
             embedding_dim: f,
             num_heads: heads,
             num_layers: layers,
