@@ -327,6 +327,11 @@ def test_denoiser_only_trains_the_denoiser_alone_from_a_keypose_checkpoint(demo_
     aug["training"]["augment"]["crop_scale"] = [0.9, 1.0]
     with pytest.raises(ValueError, match="training.augment"):
         cp.train(aug, [str(demo_dir)], str(tmp_path / "aug"), init_from=str(head))
+    # a head whose weights the config's network would not hold in full (here its visual-instruction layers)
+    other = json.loads(json.dumps(cfg))
+    other["ghost"]["language_layers"] = 1
+    with pytest.raises(ValueError, match="ghost.language_layers must agree"):
+        cp.train(other, [str(demo_dir)], str(tmp_path / "other"), init_from=str(head))
     planner = cp.default_config("smoke", "act3d_planner")
     planner["training"]["denoiser_only"] = True
     with pytest.raises(ValueError, match="denoiser_only.*no denoiser"):

@@ -224,10 +224,11 @@ fn init_from_keypose_checkpoint(policy: &mut Policy, dir: &Path, cfg: &Config, i
         && a.instruction_tokens == b.instruction_tokens
         && a.instruction_dim == b.instruction_dim
         && a.backbone.kind == b.backbone.kind
-        && a.backbone.channels == b.backbone.channels;
+        && a.backbone.channels == b.backbone.channels
+        && a.ghost.language_layers == b.ghost.language_layers;
     if !same {
         return Err(PolicyError::Checkpoint(format!(
-            "{}: its encoder/keypose architecture differs from this config (preset {} vs {}); train the keypose checkpoint with the same preset",
+            "{}: its encoder/keypose architecture differs from this config (preset {} vs {}; cameras, image size, widths, layers, trunk and ghost.language_layers must agree); train the keypose checkpoint with the same preset and overrides",
             dir.display(),
             a.preset,
             b.preset
