@@ -14,7 +14,7 @@
 //! before 2026-12-20) kept the encoder's and the keypose head's tensors at the root
 //! (`backbone.*`, `fpn.*`, `proprio.*`, `instruction.*`, `ghost_stages.*`,
 //! `rotation_gripper.*`), and its openloop_diffusion checkpoints carried a keypose head they
-//! never trained. Both formats load: `read_weights` gives a file's tensors under format-2
+//! never trained. Both formats load: `read_tensors` gives a file's tensors under format-2
 //! names (dropping those untrained heads), and the next save of a resumed run writes format 2.
 
 use std::collections::BTreeMap;
