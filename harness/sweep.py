@@ -83,11 +83,35 @@ def run_job(job: Job) -> dict:
     return info
 
 
-def start_order(ready: list[Job]) -> list[Job]:
+def dependents(jobs: list[Job]) -> dict[str, int]:
+    """How many jobs of the plan need each job, directly or through others (a task's demos
+    are needed by all its training and evaluation, a keypose head by its denoisers and their
+    evaluations, a leaf training only by its evaluation)."""
+    needed_by: dict[str, set[str]] = {j.name: set() for j in jobs}
+    for j in jobs:
+        for d in j.after:
+            if d in needed_by:
+                needed_by[d].add(j.name)
+    memo: dict[str, set[str]] = {}
+
+    def below(name: str) -> set[str]:
+        if name not in memo:
+            memo[name] = set()
+            for n in needed_by[name]:
+                memo[name] |= {n} | below(n)
+        return memo[name]
+
+    return {j.name: len(below(j.name)) for j in jobs}
+
+
+def start_order(ready: list[Job], needed: dict[str, int] | None = None) -> list[Job]:
     """The order in which ready jobs start: evaluations first, so that a sweep cut short has
     finished whole cells (rows a report can show) rather than checkpoints nobody evaluated;
-    otherwise plan order."""
-    return sorted(ready, key=lambda j: j.kind != "eval")
+    then the jobs more jobs wait for (`dependents`: demos, then keypose heads), so that one
+    long leaf training (openloop_diffusion's) does not hold back a task's demos or a head
+    while the other worker idles; otherwise plan order."""
+    needed = needed or {}
+    return sorted(ready, key=lambda j: (j.kind != "eval", -needed.get(j.name, 0)))
 
 
 def threads_for(ready: int, running: int, threads_alone: int | None) -> int | None:
@@ -195,11 +219,12 @@ class RayJobs:
 def run(spec: Spec | Ablation, progress: bool = True, log=None, backend: str = "local", address: str | None = None) -> dict:
     """Run every job whose dependencies succeeded, `spec.workers` at a time (locally) or
     as many as the Ray cluster has CPUs; of the jobs ready, evaluations start first, the
-    rest in plan order."""
+    rest by how many jobs wait for them, then in plan order (`start_order`)."""
     from tqdm import tqdm
 
     jobs = plan_ablation(spec) if isinstance(spec, Ablation) else plan(spec)
     by_name = {j.name: j for j in jobs}
+    needed = dependents(jobs)
     Path(spec.out).mkdir(parents=True, exist_ok=True)
     if isinstance(spec, Ablation):
         # what `harness report` needs to lay the store out as an ablation table
@@ -252,7 +277,7 @@ def run(spec: Spec | Ablation, progress: bool = True, log=None, backend: str = "
                     continue
                 if all(d == "ok" for d in deps):
                     ready.append(j)
-            ready = start_order(ready)
+            ready = start_order(ready, needed)
             for j in ready[:max(0, jobs_runner.slots - len(running))]:
                 running[j.name] = jobs_runner.submit(j, threads=threads_for(len(ready), len(running), jobs_runner.threads_alone))
                 clock.started(j.name)

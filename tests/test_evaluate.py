@@ -345,6 +345,27 @@ def test_wall_time_of_a_resumed_sweep_sums_its_runs_to_their_last_finished_jobs(
     assert sweep_log.wall_time(tmp_path / "nothing") is None
 
 
+def test_jobs_others_wait_for_start_before_a_leaf_training(tmp_path):
+    # the lead sweep, two tasks: with the first task's demos done, its head and openloop_diffusion (a leaf:
+    # only its evaluation waits for it) are ready beside the second task's demos; the head and the demos,
+    # which many jobs wait for, start before the leaf
+    from harness import sweep, sweep_plan
+
+    spec = tmp_path / "s.toml"
+    spec.write_text(SPEC.replace('methods = ["expert"]', 'methods = ["chained_diffuser", "act3d_planner", "openloop_diffusion"]')
+                    .replace('tasks = ["close_door"]', 'tasks = ["close_door", "push_button"]')
+                    .replace("demos = 0", "demos = 2").format(out=tmp_path / "out"))
+    jobs = sweep_plan.plan(sweep_plan.Spec.load(spec))
+    needed = sweep.dependents(jobs)
+    # the demos: 3 trainings and 6 evaluations (2 cameras); the head: the denoiser and 4 evaluations
+    assert needed["demos close_door"] == 9 and needed["train close_door act3d_planner seed0"] == 5
+    assert needed["train close_door openloop_diffusion seed0"] == 2
+    done = {"demos close_door"}
+    ready = [j for j in jobs if j.name not in done and all(d in done for d in j.after)]
+    assert [j.name for j in sweep.start_order(ready, needed)] == [
+        "demos push_button", "train close_door act3d_planner seed0", "train close_door openloop_diffusion seed0"]
+
+
 def test_ready_evaluations_start_before_further_training(tmp_path):
     from harness import sweep, sweep_plan
 
