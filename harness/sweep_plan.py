@@ -24,6 +24,9 @@ The spec is TOML:
     [method_overrides.chained_diffuser]  # optional: overrides for one method's training jobs (after train_overrides)
     "training.denoiser_only" = true
 
+    [task_overrides.close_door.act3d_planner]  # optional: overrides for one method on one task (applied last)
+    "ghost.language_layers" = 2
+
 An ablation spec (it has a `factor`) varies one setting of one method on some tasks of a
 benchmark spec (`base`), reusing that benchmark's demos and trained checkpoints:
 
@@ -107,15 +110,20 @@ class Spec:
     # config overrides for one method's training jobs, applied after train_overrides,
     # e.g. { chained_diffuser = { "training.denoiser_only" = true } }
     method_overrides: dict = dataclasses.field(default_factory=dict)
+    # config overrides for one method's training jobs on one task, applied last,
+    # e.g. { pick_and_lift = { act3d_planner = { "ghost.language_layers" = 2 } } }
+    task_overrides: dict = dataclasses.field(default_factory=dict)
 
     def steps_for(self, task: str, method: str) -> int | None:
         """Training steps of `method` on `task`: the task's own, else the method's, else the
         preset's (None)."""
         return self.task_steps.get(task, {}).get(method, self.steps.get(method))
 
-    def overrides_for(self, method: str) -> dict:
-        """The config overrides of `method`'s training jobs: train_overrides, then its own."""
-        return {**self.train_overrides, **self.method_overrides.get(method, {})}
+    def overrides_for(self, task: str, method: str) -> dict:
+        """The config overrides of `method`'s training jobs on `task`: train_overrides, then
+        the method's own, then the task's for that method."""
+        return {**self.train_overrides, **self.method_overrides.get(method, {}),
+                **self.task_overrides.get(task, {}).get(method, {})}
 
     @staticmethod
     def load(path: str | Path) -> "Spec":
@@ -150,14 +158,20 @@ class Spec:
             if method not in learned or not isinstance(overrides, dict):
                 raise ValueError(f"{path}: method_overrides.{method}: expected a table of config overrides for one of "
                                  f"the spec's learned methods ({', '.join(learned)})")
-        for method in learned:
-            cfg = cp.default_config(spec.preset, method)
-            try:
-                for key, value in spec.overrides_for(method).items():
-                    apply_override(cfg, f"{key}={json.dumps(value)}")
-                cp.validate_config(cfg)
-            except ValueError as e:
-                raise ValueError(f"{path}: train_overrides / method_overrides for {method}: {e}") from None
+        for task, methods in spec.task_overrides.items():
+            if task not in spec.tasks or not isinstance(methods, dict) or any(
+                    m not in learned or not isinstance(o, dict) for m, o in methods.items()):
+                raise ValueError(f"{path}: task_overrides.{task}: expected a table of config overrides per learned method "
+                                 f"({', '.join(learned)}) for one of the spec's tasks")
+        for task in spec.tasks:
+            for method in learned:
+                cfg = cp.default_config(spec.preset, method)
+                try:
+                    for key, value in spec.overrides_for(task, method).items():
+                        apply_override(cfg, f"{key}={json.dumps(value)}")
+                    cp.validate_config(cfg)
+                except ValueError as e:
+                    raise ValueError(f"{path}: train_overrides / method_overrides / task_overrides for {method} on {task}: {e}") from None
         try:
             Perturbation(**spec.demo_perturbation)
         except (TypeError, ValueError) as e:
@@ -214,7 +228,7 @@ def plan(spec: Spec) -> list[Job]:
                 jobs.append(Job("train", train_job_name(task, method, seed),
                                 {"task": task, "method": method, "preset": spec.preset, "seed": seed, "demos": demos,
                                  "out": checkpoint_dir(out, task, method, seed), "steps": spec.steps_for(task, method),
-                                 "init_from": init_from, "overrides": spec.overrides_for(method)}, after))
+                                 "init_from": init_from, "overrides": spec.overrides_for(task, method)}, after))
         from tasks import registry
 
         cameras = [c for c in spec.cameras if c == "default" or registry.task_class(task).GROUP in spec.perturb_groups]
@@ -322,7 +336,7 @@ def plan_ablation(ab: Ablation) -> list[Job]:
                 jobs.append(Job("train", after, {"task": task, "method": ab.method, "preset": base.preset, "seed": seed,
                                                  "demos": str(Path(base.out) / "demos" / task), "out": ckpt,
                                                  "steps": ab.steps or base.steps_for(task, ab.method), "init_from": init_from,
-                                                 "overrides": {**base.overrides_for(ab.method), ab.factor: value}}, deps))
+                                                 "overrides": {**base.overrides_for(task, ab.method), ab.factor: value}}, deps))
             jobs.append(Job("eval", f"eval {task} {arm} {ab.camera}",
                             {"task": task, "method": ab.method, "checkpoint": ckpt, "episodes": ab.episodes,
                              "camera_perturb": ab.camera == "perturbed", "results": str(Path(ab.out) / "results.sqlite"),
