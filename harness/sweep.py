@@ -104,14 +104,20 @@ def dependents(jobs: list[Job]) -> dict[str, int]:
     return {j.name: len(below(j.name)) for j in jobs}
 
 
-def start_order(ready: list[Job], needed: dict[str, int] | None = None) -> list[Job]:
+def start_order(ready: list[Job], needed: dict[str, int] | None = None, cost=None) -> list[Job]:
     """The order in which ready jobs start: evaluations first, so that a sweep cut short has
     finished whole cells (rows a report can show) rather than checkpoints nobody evaluated;
     then the jobs more jobs wait for (`dependents`: demos, then keypose heads), so that one
     long leaf training (openloop_diffusion's) does not hold back a task's demos or a head
-    while the other worker idles; otherwise plan order."""
+    while the other worker idles; of those alike, the shorter first (`cost`: estimated
+    seconds, TimeLeft.cost), so that more cells finish sooner; otherwise plan order."""
     needed = needed or {}
-    return sorted(ready, key=lambda j: (j.kind != "eval", -needed.get(j.name, 0)))
+
+    def seconds(j: Job) -> float:
+        c = cost(j) if cost is not None else None
+        return 0.0 if c is None else c
+
+    return sorted(ready, key=lambda j: (j.kind != "eval", -needed.get(j.name, 0), seconds(j)))
 
 
 def threads_for(ready: int, running: int, threads_alone: int | None) -> int | None:
@@ -219,7 +225,7 @@ class RayJobs:
 def run(spec: Spec | Ablation, progress: bool = True, log=None, backend: str = "local", address: str | None = None) -> dict:
     """Run every job whose dependencies succeeded, `spec.workers` at a time (locally) or
     as many as the Ray cluster has CPUs; of the jobs ready, evaluations start first, the
-    rest by how many jobs wait for them, then in plan order (`start_order`)."""
+    rest by how many jobs wait for them, then the shorter first (`start_order`)."""
     from tqdm import tqdm
 
     jobs = plan_ablation(spec) if isinstance(spec, Ablation) else plan(spec)
@@ -277,7 +283,7 @@ def run(spec: Spec | Ablation, progress: bool = True, log=None, backend: str = "
                     continue
                 if all(d == "ok" for d in deps):
                     ready.append(j)
-            ready = start_order(ready, needed)
+            ready = start_order(ready, needed, clock.cost)
             for j in ready[:max(0, jobs_runner.slots - len(running))]:
                 running[j.name] = jobs_runner.submit(j, threads=threads_for(len(ready), len(running), jobs_runner.threads_alone))
                 clock.started(j.name)

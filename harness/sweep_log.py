@@ -80,28 +80,30 @@ class TimeLeft:
         elif "seconds" in info and "error" not in info:
             self.noop.append(info["seconds"])
 
+    def cost(self, job: Job) -> float | None:
+        """Estimated seconds `job` takes: the median from-scratch time of its cost class
+        (else of its kind, else of every job), or of a no-op rerun if an earlier run finished
+        it; None while no job's time has been measured."""
+        if not self.samples:
+            return None
+        if job.name in self.done_before:
+            return statistics.median(self.noop) if self.noop else self.NOOP_SECONDS
+        xs = self.samples.get(cost_class(job)) or [x for cls, v in self.samples.items() if cls[0] == job.kind for x in v]
+        return statistics.median(xs or [x for v in self.samples.values() for x in v])
+
     def seconds_left(self, remaining: list[Job], running: dict, slots: int) -> float | None:
         """Estimated seconds until the `remaining` jobs (the running ones among them) are
         done, or None while no job's time has been measured."""
         if not self.samples:
             return None
-        median = statistics.median
-        by_kind: dict[str, list[float]] = {}
-        for cls, xs in self.samples.items():
-            by_kind.setdefault(cls[0], []).extend(xs)
-        overall = median([x for xs in self.samples.values() for x in xs])
-        noop = median(self.noop) if self.noop else self.NOOP_SECONDS
         total = 0.0
         for j in remaining:
-            if j.name in self.done_before:
-                cost = noop
-            else:
-                xs = self.samples.get(cost_class(j)) or by_kind.get(j.kind)
-                cost = median(xs) if xs else overall
+            cost = self.cost(j)
             if j.name in running and j.name in self.t_start:
                 cost = max(0.0, cost - (time.perf_counter() - self.t_start[j.name]))
             total += cost
         return total / max(1, slots)
+
 
 RUNS_LOG = "sweep_runs.jsonl"
 

@@ -364,6 +364,15 @@ def test_jobs_others_wait_for_start_before_a_leaf_training(tmp_path):
     ready = [j for j in jobs if j.name not in done and all(d in done for d in j.after)]
     assert [j.name for j in sweep.start_order(ready, needed)] == [
         "demos push_button", "train close_door act3d_planner seed0", "train close_door openloop_diffusion seed0"]
+    # of jobs alike (leaves), the shorter first: with the head done, chained_diffuser's denoiser (measured
+    # shorter) before openloop_diffusion, which comes first in plan order
+    done |= {"demos push_button", "train close_door act3d_planner seed0"}
+    ready = [j for j in jobs if j.name not in done and j.kind == "train" and all(d in done for d in j.after)]
+    assert [j.name for j in ready][:2] == ["train close_door chained_diffuser seed0", "train close_door openloop_diffusion seed0"]
+    minutes = {"chained_diffuser": 10, "act3d_planner": 60, "openloop_diffusion": 100}
+    order = [j.name for j in sweep.start_order(ready, needed, lambda j: minutes[j.args["method"]] * 60.0)]
+    assert order == ["train push_button act3d_planner seed0", "train close_door chained_diffuser seed0",
+                     "train close_door openloop_diffusion seed0", "train push_button openloop_diffusion seed0"]
 
 
 def test_ready_evaluations_start_before_further_training(tmp_path):
