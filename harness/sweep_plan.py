@@ -164,14 +164,22 @@ class Spec:
                 raise ValueError(f"{path}: task_overrides.{task}: expected a table of config overrides per learned method "
                                  f"({', '.join(learned)}) for one of the spec's tasks")
         for task in spec.tasks:
+            configs = {}
             for method in learned:
                 cfg = cp.default_config(spec.preset, method)
                 try:
                     for key, value in spec.overrides_for(task, method).items():
                         apply_override(cfg, f"{key}={json.dumps(value)}")
-                    cp.validate_config(cfg)
+                    configs[method] = cp.validate_config(cfg)
                 except ValueError as e:
                     raise ValueError(f"{path}: train_overrides / method_overrides / task_overrides for {method} on {task}: {e}") from None
+            for method in HEAD_METHODS:
+                if method in configs and "act3d_planner" in configs:  # trained from its head (plan)
+                    key = cp.keypose_architecture_difference(configs["act3d_planner"], configs[method])
+                    if key is not None:
+                        raise ValueError(f"{path}: on {task}, {method} is trained from act3d_planner's keypose head, but "
+                                         f"their configs differ in {key}; give both the same {key} (method_overrides / "
+                                         "task_overrides)")
         try:
             Perturbation(**spec.demo_perturbation)
         except (TypeError, ValueError) as e:

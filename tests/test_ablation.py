@@ -164,15 +164,19 @@ def test_task_steps_override_a_methods_steps_on_their_task_only(tmp_path):
 def test_task_overrides_reach_one_methods_jobs_on_their_task_only_and_last(tmp_path):
     spec = _write(tmp_path, "to.toml", BASE.replace('tasks = ["close_door"]', 'tasks = ["close_door", "open_box"]')
                   .format(out=tmp_path / "to") + '[method_overrides.act3d_planner]\n"training.rotation_weight" = 2.0\n'
-                  '[task_overrides.open_box.act3d_planner]\n"training.rotation_weight" = 3.0\n"ghost.language_layers" = 2\n')
+                  '[task_overrides.open_box.act3d_planner]\n"training.rotation_weight" = 3.0\n"ghost.language_layers" = 2\n'
+                  '[task_overrides.open_box.chained_diffuser]\n"ghost.language_layers" = 2\n')
     overrides = {(j.args["task"], j.args["method"]): j.args["overrides"] for j in sweep_plan.plan(sweep_plan.load(spec)) if j.kind == "train"}
     assert overrides == {("close_door", "act3d_planner"): {"training.rotation_weight": 2.0}, ("close_door", "chained_diffuser"): {},
                          ("open_box", "act3d_planner"): {"training.rotation_weight": 3.0, "ghost.language_layers": 2},
-                         ("open_box", "chained_diffuser"): {}}
+                         ("open_box", "chained_diffuser"): {"ghost.language_layers": 2}}
     for body, message in {'[task_overrides.wipe_desk.act3d_planner]\n"ghost.language_layers" = 2\n': "task_overrides.wipe_desk",
                           '[task_overrides.close_door.expert]\n"ghost.language_layers" = 2\n': "learned method",
                           'task_overrides = { close_door = { act3d_planner = 2 } }\n': "table of config overrides",
-                          '[task_overrides.close_door.act3d_planner]\n"ghost.language_layers" = -1\n': "language_layers"}.items():
+                          '[task_overrides.close_door.act3d_planner]\n"ghost.language_layers" = -1\n': "language_layers",
+                          # the head and the denoiser trained from it must agree in architecture
+                          '[task_overrides.close_door.act3d_planner]\n"ghost.language_layers" = 2\n':
+                              "chained_diffuser is trained from act3d_planner's keypose head.*ghost.language_layers"}.items():
         spec = _write(tmp_path, "bad.toml", BASE.format(out=tmp_path / "bad") + body)
         with pytest.raises(ValueError, match=message):
             sweep_plan.load(spec)

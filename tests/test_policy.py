@@ -330,8 +330,11 @@ def test_denoiser_only_trains_the_denoiser_alone_from_a_keypose_checkpoint(demo_
     # a head whose weights the config's network would not hold in full (here its visual-instruction layers)
     other = json.loads(json.dumps(cfg))
     other["ghost"]["language_layers"] = 1
-    with pytest.raises(ValueError, match="ghost.language_layers must agree"):
+    with pytest.raises(ValueError, match="differs from this config in ghost.language_layers"):
         cp.train(other, [str(demo_dir)], str(tmp_path / "other"), init_from=str(head))
+    # the same check, on two configs (the sweep runs it when a spec loads)
+    assert cp.keypose_architecture_difference(cfg, other) == "ghost.language_layers"
+    assert cp.keypose_architecture_difference(cp.default_config("smoke", "act3d_planner"), cfg) is None  # method and training may differ
     planner = cp.default_config("smoke", "act3d_planner")
     planner["training"]["denoiser_only"] = True
     with pytest.raises(ValueError, match="denoiser_only.*no denoiser"):

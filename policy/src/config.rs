@@ -460,6 +460,30 @@ impl Config {
         self.method != Method::OpenloopDiffusion
     }
 
+    /// The first setting, by its config key, in which the scene encoder or keypose head that
+    /// `self` builds differs from `other`'s (None: a keypose checkpoint of one serves as the
+    /// other's `--init-from`). Training settings (augmentation, steps) may differ.
+    pub fn keypose_architecture_difference(&self, other: &Config) -> Option<&'static str> {
+        let (a, b) = (self, other);
+        [
+            ("cameras", a.cameras == b.cameras),
+            ("image_size", a.image_size == b.image_size),
+            ("embedding_dim", a.embedding_dim == b.embedding_dim),
+            ("num_heads", a.num_heads == b.num_heads),
+            ("num_layers", a.num_layers == b.num_layers),
+            ("rotary_position_scale", a.rotary_position_scale == b.rotary_position_scale),
+            ("coarse_stride", a.coarse_stride == b.coarse_stride),
+            ("instruction_tokens", a.instruction_tokens == b.instruction_tokens),
+            ("instruction_dim", a.instruction_dim == b.instruction_dim),
+            ("backbone.kind", a.backbone.kind == b.backbone.kind),
+            ("backbone.channels", a.backbone.channels == b.backbone.channels),
+            ("ghost.language_layers", a.ghost.language_layers == b.ghost.language_layers),
+        ]
+        .into_iter()
+        .find(|(_, same)| !same)
+        .map(|(key, _)| key)
+    }
+
     /// Methods with the trajectory network (all but act3d_planner).
     pub fn has_diffuser(&self) -> bool {
         self.method != Method::Act3dPlanner
@@ -682,5 +706,16 @@ mod tests {
         let mut value: serde_json::Value = serde_json::from_str(&c.to_json()).unwrap();
         value.as_object_mut().unwrap().remove("coarse_stride");
         assert_eq!(Config::from_json(&value.to_string()).unwrap().coarse_stride, 8);
+    }
+
+    #[test]
+    fn a_denoiser_config_shares_its_heads_architecture_whatever_its_training_settings() {
+        let head = Config::preset("cpu", "act3d_planner").unwrap();
+        let mut denoiser = Config::preset("cpu", "chained_diffuser").unwrap();
+        denoiser.training.keypose_noise = [0.02, 20.0];
+        assert_eq!(head.keypose_architecture_difference(&denoiser), None);
+        denoiser.ghost.language_layers = 2;
+        assert_eq!(head.keypose_architecture_difference(&denoiser), Some("ghost.language_layers"));
+        assert_eq!(head.keypose_architecture_difference(&Config::preset("paper", "act3d_planner").unwrap()), Some("image_size"));
     }
 }

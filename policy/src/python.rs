@@ -348,6 +348,14 @@ fn validate_config<'py>(py: Python<'py>, config: &Bound<'py, PyAny>) -> PyResult
     json_to_py(py, &config_arg(config)?.to_json())
 }
 
+/// The first config key in which the encoder or keypose head of config `a` differs from
+/// `b`'s, or None when a keypose checkpoint trained with `a` can start a `b` policy
+/// (`--init-from`).
+#[pyfunction]
+fn keypose_architecture_difference(a: &Bound<'_, PyAny>, b: &Bound<'_, PyAny>) -> PyResult<Option<&'static str>> {
+    Ok(config_arg(a)?.keypose_architecture_difference(&config_arg(b)?))
+}
+
 /// Train a policy on demo folders into `out_dir` (resumable). `progress(dict)` is called
 /// every `training.log_every` steps; if it raises, training saves a checkpoint and stops.
 #[pyfunction]
@@ -699,6 +707,7 @@ fn chained_policy(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add("TrainingDiverged", m.py().get_type::<TrainingDiverged>())?;
     m.add_function(wrap_pyfunction!(default_config, m)?)?;
     m.add_function(wrap_pyfunction!(validate_config, m)?)?;
+    m.add_function(wrap_pyfunction!(keypose_architecture_difference, m)?)?;
     m.add_function(wrap_pyfunction!(train, m)?)?;
     m.add_function(wrap_pyfunction!(bench_train, m)?)?;
     m.add_function(wrap_pyfunction!(open_loop_errors, m)?)?;

@@ -213,25 +213,12 @@ fn init_from_keypose_checkpoint(policy: &mut Policy, dir: &Path, cfg: &Config, i
             meta.config.method
         )));
     }
-    let (a, b) = (&meta.config, cfg);
-    let same = a.cameras == b.cameras
-        && a.image_size == b.image_size
-        && a.embedding_dim == b.embedding_dim
-        && a.num_heads == b.num_heads
-        && a.num_layers == b.num_layers
-        && a.rotary_position_scale == b.rotary_position_scale
-        && a.coarse_stride == b.coarse_stride
-        && a.instruction_tokens == b.instruction_tokens
-        && a.instruction_dim == b.instruction_dim
-        && a.backbone.kind == b.backbone.kind
-        && a.backbone.channels == b.backbone.channels
-        && a.ghost.language_layers == b.ghost.language_layers;
-    if !same {
+    if let Some(key) = meta.config.keypose_architecture_difference(cfg) {
         return Err(PolicyError::Checkpoint(format!(
-            "{}: its encoder/keypose architecture differs from this config (preset {} vs {}; cameras, image size, widths, layers, trunk and ghost.language_layers must agree); train the keypose checkpoint with the same preset and overrides",
+            "{}: its encoder/keypose architecture differs from this config in {key} (preset {} vs {}; cameras, image size, widths, layers, trunk and ghost.language_layers must agree); train the keypose checkpoint with the same preset and overrides",
             dir.display(),
-            a.preset,
-            b.preset
+            meta.config.preset,
+            cfg.preset
         )));
     }
     if meta.data.as_ref().map(|d| &d.hash) != Some(&info.hash) {
