@@ -22,7 +22,7 @@ import traceback
 from pathlib import Path
 
 from harness.results import arm_label
-from harness.sweep_log import RUNS_LOG, TimeLeft
+from harness.sweep_log import RUNS_LOG, MemoryUse, TimeLeft, available_mb
 from harness.sweep_plan import INFERENCE_FACTORS, Ablation, Job, Spec, load, plan, plan_ablation
 
 USER_THREADS = int(os.environ["OMP_NUM_THREADS"]) if os.environ.get("OMP_NUM_THREADS", "").isdigit() else None
@@ -120,6 +120,18 @@ def start_order(ready: list[Job], needed: dict[str, int] | None = None, cost=Non
     return sorted(ready, key=lambda j: (j.kind != "eval", -needed.get(j.name, 0), seconds(j)))
 
 
+RAMP_SECONDS = 180.0  # a job started this recently may not have reached its peak memory yet
+
+
+def fits(estimate_mb: float | None, available: float | None, ramping_mb: float) -> bool:
+    """Whether a job expected to need `estimate_mb` at its peak fits in the `available`
+    memory less what the jobs still starting up (`ramping_mb`) will take; unknown figures
+    do not hold a job back."""
+    if estimate_mb is None or available is None:
+        return True
+    return estimate_mb <= available - ramping_mb
+
+
 def threads_for(ready: int, running: int, threads_alone: int | None) -> int | None:
     """libtorch threads for the next job to start, given how many jobs are ready (it among
     them) and running: every core's thread when it starts alone with no other job ready
@@ -137,9 +149,17 @@ def _worker(job: Job, threads: int | None = None):
         info = run_job(job)
         if threads:
             info["threads"] = threads
+        info["peak_rss_mb"] = peak_rss_mb()
         return job.name, True, info
     except BaseException as e:  # noqa: BLE001 - reported, the sweep goes on
         return job.name, False, {"error": f"{type(e).__name__}: {e}", "trace": traceback.format_exc(limit=4)[-1500:]}
+
+
+def peak_rss_mb() -> int:
+    """This process's peak resident memory (a pool worker runs one job: that job's)."""
+    import resource
+
+    return round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)  # Linux: kilobytes
 
 
 def _ray_worker(job: Job, cwd: str):
@@ -156,6 +176,7 @@ class PoolJobs:
         # before the sweep: the other cores are busy with something else)
         self.threads_alone = USER_THREADS or os.cpu_count() or 1
         self.pool = mp.get_context("spawn").Pool(workers, maxtasksperchild=1)
+        self.local = True  # its jobs share this machine's memory
 
     def __enter__(self):
         return self
@@ -190,6 +211,7 @@ class RayJobs:
             ray.init(num_cpus=spec.workers, include_dashboard=False, log_to_driver=False)
         self.slots = max(1, int(ray.cluster_resources().get("CPU", spec.workers)))
         self.threads_alone = None  # a Ray task holds one CPU of its node, alone or not
+        self.local = False  # its jobs spread over the nodes: this machine's memory says nothing
         self.remote = ray.remote(num_cpus=1, max_calls=1, max_retries=0)(_ray_worker)
         self.cwd = os.getcwd()  # job paths are relative to the driver's folder
         self.shard_of = {}
@@ -241,6 +263,8 @@ def run(spec: Spec | Ablation, progress: bool = True, log=None, backend: str = "
             "kind": "inference" if spec.factor in INFERENCE_FACTORS else "training"}, indent=1))
     log_path = Path(spec.out) / "sweep.log"
     clock = TimeLeft(log_path, jobs)
+    memory = MemoryUse(log_path, jobs)
+    started_at: dict[str, float] = {}
     from harness.provenance import git_commit
 
     with open(Path(spec.out) / RUNS_LOG, "a") as f:  # one line per run of this sweep, for its total wall time
@@ -284,11 +308,20 @@ def run(spec: Spec | Ablation, progress: bool = True, log=None, backend: str = "
                 if all(d == "ok" for d in deps):
                     ready.append(j)
             ready = start_order(ready, needed, clock.cost)
-            for j in ready[:max(0, jobs_runner.slots - len(running))]:
+            free = available_mb() if jobs_runner.local else None
+            for j in ready:
+                if len(running) >= jobs_runner.slots:
+                    break
+                now = time.perf_counter()
+                ramping = sum(memory.estimate(by_name[n]) or 0.0 for n in running if now - started_at.get(n, 0.0) < RAMP_SECONDS)
+                if running and not fits(memory.estimate(j), free, ramping):
+                    continue  # it would not fit beside the running jobs: a smaller one may; it waits
                 running[j.name] = jobs_runner.submit(j, threads=threads_for(len(ready), len(running), jobs_runner.threads_alone))
+                started_at[j.name] = now
                 clock.started(j.name)
             for name, ok, info in jobs_runner.finished(running):
                 del running[name]
+                memory.finished(name, info)
                 note(name, ok, info)
             time.sleep(0.2)
     bar.close()

@@ -105,6 +105,51 @@ class TimeLeft:
         return total / max(1, slots)
 
 
+class MemoryUse:
+    """The peak memory of a sweep's jobs, read back from its log (`peak_rss_mb`, each job's
+    process), so that the scheduler starts a job only where the machine's free memory holds
+    it beside the running ones (two trainings on 100 demos each need more than 23 GB)."""
+
+    def __init__(self, log_path: str | Path, jobs: list[Job]):
+        self.by_name = {j.name: j for j in jobs}
+        self.peaks: dict[str, float] = {}
+        if Path(log_path).exists():
+            for line in Path(log_path).read_text().splitlines():
+                try:
+                    entry = json.loads(line)
+                except json.JSONDecodeError:
+                    continue
+                if entry.get("job") in self.by_name:
+                    self.finished(entry["job"], entry)
+
+    def finished(self, name: str, info: dict) -> None:
+        if info.get("peak_rss_mb"):
+            self.peaks[name] = max(self.peaks.get(name, 0.0), float(info["peak_rss_mb"]))
+
+    def estimate(self, job: Job) -> float | None:
+        """Megabytes `job` is expected to need at its peak: its own earlier peak, else the
+        largest of its task's jobs of the same kind (a task's trainings load the same demos),
+        else the largest of its cost class; None where nothing alike has been measured."""
+        if job.name in self.peaks:
+            return self.peaks[job.name]
+        same_task = [p for n, p in self.peaks.items()
+                     if self.by_name[n].kind == job.kind and self.by_name[n].args.get("task") == job.args.get("task")]
+        alike = same_task or [p for n, p in self.peaks.items() if cost_class(self.by_name[n]) == cost_class(job)]
+        return max(alike) if alike else None
+
+
+def available_mb() -> float | None:
+    """The memory the kernel can give new work now (MemAvailable), or None where
+    /proc/meminfo cannot say (not Linux)."""
+    try:
+        for line in Path("/proc/meminfo").read_text().splitlines():
+            if line.startswith("MemAvailable:"):
+                return int(line.split()[1]) / 1024
+    except (OSError, ValueError, IndexError):
+        return None
+    return None
+
+
 RUNS_LOG = "sweep_runs.jsonl"
 
 

@@ -375,6 +375,34 @@ def test_jobs_others_wait_for_start_before_a_leaf_training(tmp_path):
                      "train close_door openloop_diffusion seed0", "train push_button openloop_diffusion seed0"]
 
 
+def test_a_job_starts_only_where_free_memory_holds_its_expected_peak(tmp_path):
+    # the lead sweep on two cores and 23 GB: put_cup_in_cabinet's head peaked at 14 GB, so its denoiser waits
+    # while another task's head runs, and a smaller task's denoiser (measured 5 GB) starts instead
+    from harness import sweep, sweep_log, sweep_plan
+
+    spec = tmp_path / "s.toml"
+    spec.write_text(SPEC.replace('methods = ["expert"]', 'methods = ["chained_diffuser", "act3d_planner"]')
+                    .replace('tasks = ["close_door"]', 'tasks = ["close_door", "push_button"]')
+                    .replace("demos = 0", "demos = 2").format(out=tmp_path / "out"))
+    jobs = sweep_plan.plan(sweep_plan.Spec.load(spec))
+    log = tmp_path / "sweep.log"
+    log.write_text("\n".join(json.dumps(e) for e in [
+        {"job": "train close_door act3d_planner seed0", "ok": True, "peak_rss_mb": 14000},
+        {"job": "train push_button act3d_planner seed0", "ok": True, "peak_rss_mb": 5000},
+        {"job": "eval close_door expert default", "ok": True},  # no figure: an older log line
+    ]) + "\n" + '{"job": "tr')
+    memory = sweep_log.MemoryUse(log, jobs)
+    by_name = {j.name: j for j in jobs}
+    assert memory.estimate(by_name["train close_door chained_diffuser seed0"]) == 14000  # its task's training
+    assert memory.estimate(by_name["train push_button chained_diffuser seed0"]) == 5000
+    assert memory.estimate(by_name["eval close_door act3d_planner seed0 default"]) is None  # nothing alike measured
+    assert not sweep.fits(14000, available=13500, ramping_mb=0)
+    assert sweep.fits(5000, available=13500, ramping_mb=0)
+    assert not sweep.fits(5000, available=13500, ramping_mb=9000)  # a job still loading will take its share
+    assert sweep.fits(None, available=100, ramping_mb=0) and sweep.fits(14000, available=None, ramping_mb=0)
+    assert sweep.peak_rss_mb() > 10  # this process's own, in MB
+
+
 def test_ready_evaluations_start_before_further_training(tmp_path):
     from harness import sweep, sweep_plan
 
