@@ -123,13 +123,18 @@ def start_order(ready: list[Job], needed: dict[str, int] | None = None, cost=Non
 RAMP_SECONDS = 180.0  # a job started this recently may not have reached its peak memory yet
 
 
+MEMORY_MARGIN = (1.1, 1024.0)  # a job's expected peak is taken 10% larger, and 1 GB kept free besides
+
+
 def fits(estimate_mb: float | None, available: float | None, ramping_mb: float) -> bool:
     """Whether a job expected to need `estimate_mb` at its peak fits in the `available`
-    memory less what the jobs still starting up (`ramping_mb`) will take; unknown figures
-    do not hold a job back."""
+    memory less what the jobs still starting up (`ramping_mb`) will take, with a margin (a
+    denoiser of a task may need a little more than its head did); unknown figures do not
+    hold a job back."""
     if estimate_mb is None or available is None:
         return True
-    return estimate_mb <= available - ramping_mb
+    scale, spare = MEMORY_MARGIN
+    return estimate_mb * scale + spare <= available - ramping_mb
 
 
 def threads_for(ready: int, running: int, threads_alone: int | None) -> int | None:

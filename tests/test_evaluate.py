@@ -397,6 +397,7 @@ def test_a_job_starts_only_where_free_memory_holds_its_expected_peak(tmp_path):
     assert memory.estimate(by_name["train push_button chained_diffuser seed0"]) == 5000
     assert memory.estimate(by_name["eval close_door act3d_planner seed0 default"]) is None  # nothing alike measured
     assert not sweep.fits(14000, available=13500, ramping_mb=0)
+    assert not sweep.fits(14000, available=15000, ramping_mb=0)  # with the margin: 14000 x 1.1 + 1024
     assert sweep.fits(5000, available=13500, ramping_mb=0)
     assert not sweep.fits(5000, available=13500, ramping_mb=9000)  # a job still loading will take its share
     assert sweep.fits(None, available=100, ramping_mb=0) and sweep.fits(14000, available=None, ramping_mb=0)
