@@ -42,6 +42,20 @@ def full_job_seconds(job: Job, info: dict) -> float | None:
     return s * info["recorded"] / new if new > 0 else None
 
 
+def job_entries(log_path: str | Path):
+    """The job lines of a sweep.log (one JSON object per finished, failed or skipped job),
+    oldest first; none where it does not exist; a line cut by a kill is passed over."""
+    if not Path(log_path).exists():
+        return
+    for line in Path(log_path).read_text().splitlines():
+        try:
+            entry = json.loads(line)
+        except json.JSONDecodeError:
+            continue
+        if isinstance(entry, dict) and "job" in entry:
+            yield entry
+
+
 class TimeLeft:
     """Time left in a sweep, right after a restart too: each job not yet finished is costed
     at the median from-scratch time of its cost class over this sweep's log (earlier runs
@@ -57,15 +71,10 @@ class TimeLeft:
         self.noop: list[float] = []
         self.done_before: set[str] = set()
         self.t_start: dict[str, float] = {}
-        if Path(log_path).exists():
-            for line in Path(log_path).read_text().splitlines():
-                try:
-                    entry = json.loads(line)
-                except json.JSONDecodeError:
-                    continue  # a line cut by a kill
-                if entry.get("ok") and entry.get("job") in self.by_name:
-                    self.done_before.add(entry["job"])
-                    self.finished(entry["job"], entry)
+        for entry in job_entries(log_path):
+            if entry.get("ok") and entry["job"] in self.by_name:
+                self.done_before.add(entry["job"])
+                self.finished(entry["job"], entry)
 
     def started(self, name: str) -> None:
         self.t_start[name] = time.perf_counter()
@@ -113,14 +122,9 @@ class MemoryUse:
     def __init__(self, log_path: str | Path, jobs: list[Job]):
         self.by_name = {j.name: j for j in jobs}
         self.peaks: dict[str, float] = {}
-        if Path(log_path).exists():
-            for line in Path(log_path).read_text().splitlines():
-                try:
-                    entry = json.loads(line)
-                except json.JSONDecodeError:
-                    continue
-                if entry.get("job") in self.by_name:
-                    self.finished(entry["job"], entry)
+        for entry in job_entries(log_path):
+            if entry["job"] in self.by_name:
+                self.finished(entry["job"], entry)
 
     def finished(self, name: str, info: dict) -> None:
         if info.get("peak_rss_mb"):

@@ -345,17 +345,24 @@ def test_wall_time_of_a_resumed_sweep_sums_its_runs_to_their_last_finished_jobs(
     assert sweep_log.wall_time(tmp_path / "nothing") is None
 
 
+def two_task_plan(tmp_path, methods):
+    """The plan of SPEC on close_door and push_button with these methods and 2 demos."""
+    from harness import sweep_plan
+
+    spec = tmp_path / "s.toml"
+    spec.write_text(SPEC.replace('methods = ["expert"]', f"methods = {json.dumps(methods)}")
+                    .replace('tasks = ["close_door"]', 'tasks = ["close_door", "push_button"]')
+                    .replace("demos = 0", "demos = 2").format(out=tmp_path / "out"))
+    return sweep_plan.plan(sweep_plan.Spec.load(spec))
+
+
 def test_jobs_others_wait_for_start_before_a_leaf_training(tmp_path):
     # the lead sweep, two tasks: with the first task's demos done, its head and openloop_diffusion (a leaf:
     # only its evaluation waits for it) are ready beside the second task's demos; the head and the demos,
     # which many jobs wait for, start before the leaf
-    from harness import sweep, sweep_plan
+    from harness import sweep
 
-    spec = tmp_path / "s.toml"
-    spec.write_text(SPEC.replace('methods = ["expert"]', 'methods = ["chained_diffuser", "act3d_planner", "openloop_diffusion"]')
-                    .replace('tasks = ["close_door"]', 'tasks = ["close_door", "push_button"]')
-                    .replace("demos = 0", "demos = 2").format(out=tmp_path / "out"))
-    jobs = sweep_plan.plan(sweep_plan.Spec.load(spec))
+    jobs = two_task_plan(tmp_path, ["chained_diffuser", "act3d_planner", "openloop_diffusion"])
     needed = sweep.dependents(jobs)
     # the demos: 3 trainings and 6 evaluations (2 cameras); the head: the denoiser and 4 evaluations
     assert needed["demos close_door"] == 9 and needed["train close_door act3d_planner seed0"] == 5
@@ -378,13 +385,9 @@ def test_jobs_others_wait_for_start_before_a_leaf_training(tmp_path):
 def test_a_job_starts_only_where_free_memory_holds_its_expected_peak(tmp_path):
     # the lead sweep on two cores and 23 GB: put_cup_in_cabinet's head peaked at 14 GB, so its denoiser waits
     # while another task's head runs, and a smaller task's denoiser (measured 5 GB) starts instead
-    from harness import sweep, sweep_log, sweep_plan
+    from harness import sweep, sweep_log
 
-    spec = tmp_path / "s.toml"
-    spec.write_text(SPEC.replace('methods = ["expert"]', 'methods = ["chained_diffuser", "act3d_planner"]')
-                    .replace('tasks = ["close_door"]', 'tasks = ["close_door", "push_button"]')
-                    .replace("demos = 0", "demos = 2").format(out=tmp_path / "out"))
-    jobs = sweep_plan.plan(sweep_plan.Spec.load(spec))
+    jobs = two_task_plan(tmp_path, ["chained_diffuser", "act3d_planner"])
     log = tmp_path / "sweep.log"
     log.write_text("\n".join(json.dumps(e) for e in [
         {"job": "train close_door act3d_planner seed0", "ok": True, "peak_rss_mb": 14000},
