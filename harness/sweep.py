@@ -137,6 +137,19 @@ def fits(estimate_mb: float | None, available: float | None, ramping_mb: float) 
     return estimate_mb * scale + spare <= available - ramping_mb
 
 
+def may_start(estimate_mb: float | None, available: float | None, ramping_mb: float | None, held_back: bool) -> bool:
+    """Whether a ready job starts beside running ones: no running job of unknown size is
+    still starting up (`ramping_mb` None: the free memory does not show yet what it will
+    take), the job fits (`fits`), and where a job before it in the start order is held
+    back for memory, its own peak is known (a job of unknown size overtaking one that waits
+    for memory could take what that one waits for)."""
+    if available is None:
+        return True
+    if ramping_mb is None or (held_back and estimate_mb is None):
+        return False
+    return fits(estimate_mb, available, ramping_mb)
+
+
 def threads_for(ready: int, running: int, threads_alone: int | None) -> int | None:
     """libtorch threads for the next job to start, given how many jobs are ready (it among
     them) and running: every core's thread when it starts alone with no other job ready
@@ -314,13 +327,16 @@ def run(spec: Spec | Ablation, progress: bool = True, log=None, backend: str = "
                     ready.append(j)
             ready = start_order(ready, needed, clock.cost)
             free = available_mb() if jobs_runner.local else None
+            held_back = False  # a job earlier in the start order waits for memory
             for j in ready:
                 if len(running) >= jobs_runner.slots:
                     break
                 now = time.perf_counter()
-                ramping = sum(memory.estimate(by_name[n]) or 0.0 for n in running if now - started_at.get(n, 0.0) < RAMP_SECONDS)
-                if running and not fits(memory.estimate(j), free, ramping):
-                    continue  # it would not fit beside the running jobs: a smaller one may; it waits
+                starting = [memory.estimate(by_name[n]) for n in running if now - started_at.get(n, 0.0) < RAMP_SECONDS]
+                ramping = None if None in starting else sum(starting)
+                if running and not may_start(memory.estimate(j), free, ramping, held_back):
+                    held_back = True  # it waits for a running job to end; a smaller one of known size may go first
+                    continue
                 running[j.name] = jobs_runner.submit(j, threads=threads_for(len(ready), len(running), jobs_runner.threads_alone))
                 started_at[j.name] = now
                 clock.started(j.name)

@@ -132,13 +132,13 @@ class MemoryUse:
 
     def estimate(self, job: Job) -> float | None:
         """Megabytes `job` is expected to need at its peak: its own earlier peak, else the
-        largest of its task's jobs of the same kind (a task's trainings load the same demos),
-        else the largest of its cost class; None where nothing alike has been measured."""
+        largest of its task's jobs of the same kind (a task's trainings load the same demos:
+        another task's say little, 5 to 14 GB on the lead tasks); None where none has been
+        measured."""
         if job.name in self.peaks:
             return self.peaks[job.name]
-        same_task = [p for n, p in self.peaks.items()
-                     if self.by_name[n].kind == job.kind and self.by_name[n].args.get("task") == job.args.get("task")]
-        alike = same_task or [p for n, p in self.peaks.items() if cost_class(self.by_name[n]) == cost_class(job)]
+        alike = [p for n, p in self.peaks.items()
+                 if self.by_name[n].kind == job.kind and self.by_name[n].args.get("task") == job.args.get("task")]
         return max(alike) if alike else None
 
 

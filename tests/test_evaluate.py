@@ -404,6 +404,13 @@ def test_a_job_starts_only_where_free_memory_holds_its_expected_peak(tmp_path):
     assert sweep.fits(5000, available=13500, ramping_mb=0)
     assert not sweep.fits(5000, available=13500, ramping_mb=9000)  # a job still loading will take its share
     assert sweep.fits(None, available=100, ramping_mb=0) and sweep.fits(14000, available=None, ramping_mb=0)
+    # behind a job held back for memory, only a job of known size that fits may go first
+    assert sweep.may_start(5000, available=13500, ramping_mb=0, held_back=True)
+    assert not sweep.may_start(None, available=13500, ramping_mb=0, held_back=True)
+    assert sweep.may_start(None, available=13500, ramping_mb=0, held_back=False)
+    # beside a job of unknown size that has only just started, nothing starts: free memory does not show its share yet
+    assert not sweep.may_start(1000, available=13500, ramping_mb=None, held_back=False)
+    assert sweep.may_start(None, available=None, ramping_mb=None, held_back=True)  # no memory figure (Ray): no check
     assert sweep.peak_rss_mb() > 10  # this process's own, in MB
 
 
