@@ -282,7 +282,6 @@ def run(spec: Spec | Ablation, progress: bool = True, log=None, backend: str = "
     log_path = Path(spec.out) / "sweep.log"
     clock = TimeLeft(log_path, jobs)
     memory = MemoryUse(log_path, jobs)
-    started_at: dict[str, float] = {}
     from harness.provenance import git_commit
 
     with open(Path(spec.out) / RUNS_LOG, "a") as f:  # one line per run of this sweep, for its total wall time
@@ -326,19 +325,19 @@ def run(spec: Spec | Ablation, progress: bool = True, log=None, backend: str = "
                 if all(d == "ok" for d in deps):
                     ready.append(j)
             ready = start_order(ready, needed, clock.cost)
-            free = available_mb() if jobs_runner.local else None
+            # the free memory, read only when a job may start (not every tick while all slots are busy)
+            free = available_mb() if jobs_runner.local and ready and len(running) < jobs_runner.slots else None
             held_back = False  # a job earlier in the start order waits for memory
             for j in ready:
                 if len(running) >= jobs_runner.slots:
                     break
                 now = time.perf_counter()
-                starting = [memory.estimate(by_name[n]) for n in running if now - started_at.get(n, 0.0) < RAMP_SECONDS]
+                starting = [memory.estimate(by_name[n]) for n in running if now - clock.t_start.get(n, 0.0) < RAMP_SECONDS]
                 ramping = None if None in starting else sum(starting)
                 if running and not may_start(memory.estimate(j), free, ramping, held_back):
                     held_back = True  # it waits for a running job to end; a smaller one of known size may go first
                     continue
                 running[j.name] = jobs_runner.submit(j, threads=threads_for(len(ready), len(running), jobs_runner.threads_alone))
-                started_at[j.name] = now
                 clock.started(j.name)
             for name, ok, info in jobs_runner.finished(running):
                 del running[name]
