@@ -142,7 +142,11 @@ def build_parser() -> argparse.ArgumentParser:
                    help="local: a process pool (the spec's workers); ray: Ray tasks (a local Ray instance, or --address)")
     p.add_argument("--address", default=None, help="with --backend ray: a running Ray cluster (e.g. auto or HOST:6379)")
     p.add_argument("--workers", type=int, default=None, help="override the spec's workers")
-    p.add_argument("--tasks", nargs="+", default=None, help="override the spec's tasks")
+    p.add_argument("--tasks", nargs="+", default=None, help="only these of the spec's tasks")
+    p.add_argument("--methods", nargs="+", default=None, help="only these of the spec's methods")
+    p.add_argument("--demos", type=int, default=None, metavar="N",
+                   help="demos per task instead of the spec's (seeds 0..N-1); give --out too, a store holds one count")
+    p.add_argument("--out", default=None, help="output folder instead of the spec's out")
     _add_json(p)
     p = sub.add_parser("report", help="success tables, paired comparisons and plots from a results store")
     p.add_argument("results")

@@ -350,6 +350,36 @@ def run(spec: Spec | Ablation, progress: bool = True, log=None, backend: str = "
             "results": str(Path(spec.out) / "results.sqlite"), "seconds": round(time.perf_counter() - t0, 1)}
 
 
+def restrict(spec: Spec | Ablation, tasks=None, methods=None, demos=None, out=None) -> None:
+    """The command line's narrowing of a spec: some of its tasks or methods, fewer demos per
+    task (the first N seeds of the spec's), another output folder. A demo-count curve is the
+    same spec at several `demos` with one `out` each."""
+    if tasks:
+        outside = [t for t in tasks if t not in spec.tasks]
+        if outside:
+            raise ValueError(f"--tasks {' '.join(outside)}: not among the spec's tasks ({', '.join(spec.tasks)})")
+        spec.tasks = [t for t in spec.tasks if t in tasks]
+    if isinstance(spec, Ablation):
+        if methods or demos is not None or out:
+            raise ValueError("--methods, --demos and --out narrow a benchmark spec; an ablation spec takes its "
+                             "demos and checkpoints from its base")
+        return
+    if methods:
+        outside = [m for m in methods if m not in spec.methods]
+        if outside:
+            raise ValueError(f"--methods {' '.join(outside)}: not among the spec's methods ({', '.join(spec.methods)})")
+        spec.methods = [m for m in spec.methods if m in methods]
+    if demos is not None:
+        if demos <= 0:
+            raise ValueError(f"--demos {demos}: give a positive number of demos per task")
+        if demos != spec.demos and not out:
+            raise ValueError(f"--demos {demos}: give --out too; {spec.out} holds the spec's {spec.demos} demos per "
+                             "task and what was trained on them")
+        spec.demos = demos
+    if out:
+        spec.out = out
+
+
 def main(args) -> int:
     if args.backend == "ray":
         try:
@@ -364,8 +394,11 @@ def main(args) -> int:
         return 2
     if args.workers:
         spec.workers = args.workers
-    if args.tasks:
-        spec.tasks = args.tasks
+    try:
+        restrict(spec, tasks=args.tasks, methods=args.methods, demos=args.demos, out=args.out)
+    except ValueError as e:
+        print(f"error: {args.spec}: {e}", file=sys.stderr)
+        return 2
     summary = run(spec, progress=not args.json, backend=args.backend, address=args.address)
     if args.json:
         print(json.dumps(summary))

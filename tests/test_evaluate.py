@@ -356,6 +356,35 @@ def two_task_plan(tmp_path, methods):
     return sweep_plan.plan(sweep_plan.Spec.load(spec))
 
 
+def test_the_command_line_narrows_a_spec_to_some_tasks_methods_and_fewer_demos_in_another_folder(tmp_path):
+    # a demo-count curve (scripts/demo_curve.py) is one spec swept at several --demos, one --out each
+    from harness import sweep, sweep_plan
+
+    path = tmp_path / "s.toml"
+    path.write_text(SPEC.replace('methods = ["expert"]', 'methods = ["chained_diffuser", "act3d_planner", "expert"]')
+                    .replace('tasks = ["close_door"]', 'tasks = ["close_door", "push_button"]')
+                    .replace("demos = 0", "demos = 4").format(out=tmp_path / "out"))
+    spec = sweep_plan.Spec.load(path)
+    sweep.restrict(spec, tasks=["push_button"], methods=["act3d_planner", "chained_diffuser"], demos=2,
+                   out=str(tmp_path / "d2"))
+    assert spec.tasks == ["push_button"] and spec.methods == ["chained_diffuser", "act3d_planner"]  # the spec's order
+    jobs = {j.name: j for j in sweep_plan.plan(spec)}
+    assert jobs["demos push_button"].args["episodes"] == 2
+    assert jobs["demos push_button"].args["out"] == str(tmp_path / "d2" / "demos" / "push_button")
+    assert jobs["train push_button chained_diffuser seed0"].args["init_from"] == str(
+        tmp_path / "d2" / "checkpoints" / "push_button" / "act3d_planner" / "seed0")
+    assert not any("close_door" in name or "expert" in name for name in jobs)
+    for narrowing, message in [({"tasks": ["open_fridge"]}, "--tasks open_fridge: not among the spec's tasks"),
+                               ({"methods": ["openloop_diffusion"]}, "--methods openloop_diffusion: not among"),
+                               ({"demos": 0, "out": "x"}, "positive number of demos"),
+                               ({"demos": 3}, "give --out too")]:
+        with pytest.raises(ValueError, match=message):
+            sweep.restrict(sweep_plan.Spec.load(path), **narrowing)
+    # through the command line: a clear error, nothing run
+    r = subprocess.run(HARNESS + ["sweep", str(path), "--demos", "3", "--json"], capture_output=True, text=True)
+    assert r.returncode == 2 and "give --out too" in r.stderr and not (tmp_path / "out").exists()
+
+
 def test_jobs_others_wait_for_start_before_a_leaf_training(tmp_path):
     # the lead sweep, two tasks: with the first task's demos done, its head and openloop_diffusion (a leaf:
     # only its evaluation waits for it) are ready beside the second task's demos; the head and the demos,
