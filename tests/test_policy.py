@@ -70,9 +70,27 @@ def test_resumed_training_equals_uninterrupted_bit_for_bit(demo_dir, trained, tm
     s1 = cp.train(cfg, [str(demo_dir)], str(part), stop_after=30)
     assert s1["steps_done"] == 30
     s2 = cp.train(cfg, [str(demo_dir)], str(part))
-    assert s2["resumed_from"] == 30 and s2["steps_done"] == 60
+    assert s2["resumed_from"] == 30 and s2["steps_done"] == 60 and s2["loaded_samples"]
     assert (part / "model.safetensors").read_bytes() == (out / "model.safetensors").read_bytes()
     assert (part / "optimizer.safetensors").read_bytes() == (out / "optimizer.safetensors").read_bytes()
+
+
+def test_a_rerun_of_a_finished_training_checks_it_without_loading_the_demos(demo_dir, trained):
+    # a sweep rerun calls train on every finished checkpoint: it answers from the checkpoint's record
+    # (config, demo files' hash, weights' CRC), and its refusals stay those of a resume
+    # (test_resume_refuses_other_data_or_config runs on this finished checkpoint too)
+    out, summary, _ = trained
+    before = {f.name: f.read_bytes() for f in out.iterdir()}
+    reports = []
+    again = cp.train(smoke(60, log_every=10, checkpoint_every=30), [str(demo_dir)], str(out), progress=reports.append)
+    assert not again["loaded_samples"] and reports == []
+    assert again["steps_done"] == again["resumed_from"] == 60
+    for key in ("samples", "episodes", "data_hash", "workspace"):
+        assert again[key] == summary[key], key
+    assert again["last_losses"] == json.loads((out / "config.json").read_text())["last_losses"]
+    assert {f.name: f.read_bytes() for f in out.iterdir()} == before
+    # fewer steps asked than done: also only checked (the checkpoint keeps its 60)
+    assert not cp.train(smoke(30, log_every=10, checkpoint_every=30), [str(demo_dir)], str(out))["loaded_samples"]
 
 
 def as_format1(folder: Path):

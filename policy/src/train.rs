@@ -28,10 +28,21 @@ pub fn load_samples(folders: &[PathBuf], segment_length: usize) -> Result<(Vec<S
         return Err(PolicyError::Input("dataset: no demo folders given".into()));
     }
     let mut samples = Vec::new();
+    for folder in folders {
+        samples.extend(dataset::folder_samples(folder, segment_length)?);
+    }
+    let (hash, episodes) = demo_files_hash(folders)?;
+    let info = DataInfo { hash, folders: folders.iter().map(|f| f.display().to_string()).collect(), episodes, samples: samples.len() };
+    Ok((samples, info))
+}
+
+/// What a checkpoint records as its demos (`DataInfo::hash`): CRC32 over every episode
+/// file's name and bytes, folder by folder, in name order; and how many files there are.
+/// Reads the files' bytes only, without decoding a sample.
+pub fn demo_files_hash(folders: &[PathBuf]) -> Result<(String, usize), PolicyError> {
     let mut hasher = crc32fast::Hasher::new();
     let mut episodes = 0;
     for folder in folders {
-        samples.extend(dataset::folder_samples(folder, segment_length)?);
         let mut files: Vec<PathBuf> = std::fs::read_dir(folder)
             .map_err(|e| PolicyError::io(folder, e))?
             .filter_map(|e| e.ok().map(|e| e.path()))
@@ -44,13 +55,28 @@ pub fn load_samples(folders: &[PathBuf], segment_length: usize) -> Result<(Vec<S
             episodes += 1;
         }
     }
-    let info = DataInfo {
-        hash: format!("{:08x}", hasher.finalize()),
-        folders: folders.iter().map(|f| f.display().to_string()).collect(),
-        episodes,
-        samples: samples.len(),
-    };
-    Ok((samples, info))
+    Ok((format!("{:08x}", hasher.finalize()), episodes))
+}
+
+/// A checkpoint in `out_dir` may be continued with `cfg` on demos whose files hash to
+/// `data_hash` when only training.steps differs and the demos are the same.
+fn check_resumable(meta: &CheckpointMeta, cfg: &Config, data_hash: &str, out_dir: &Path) -> Result<(), PolicyError> {
+    let mut same = meta.config.clone();
+    same.training.steps = cfg.training.steps;
+    if &same != cfg {
+        return Err(PolicyError::Checkpoint(format!(
+            "{}: holds a checkpoint of another config (only training.steps may change on resume); train into another folder",
+            out_dir.display()
+        )));
+    }
+    if meta.data.as_ref().map(|d| d.hash.as_str()) != Some(data_hash) {
+        return Err(PolicyError::Checkpoint(format!(
+            "{}: was trained on other demos (data hash {:?}, these are {data_hash}); train into another folder",
+            out_dir.display(),
+            meta.data.as_ref().map(|d| d.hash.clone()),
+        )));
+    }
+    Ok(())
 }
 
 /// The workspace box of the demos: every proprio, keypose and segment position + margin.
@@ -200,6 +226,9 @@ pub struct TrainSummary {
     pub seconds: f64,
     pub last_losses: BTreeMap<String, f64>,
     pub workspace: Workspace,
+    /// Whether this call read the demos' samples; false when the checkpoint was already
+    /// trained to the steps asked and was only checked against the config and demo files.
+    pub loaded_samples: bool,
 }
 
 /// Load the encoder and keypose head of a keypose checkpoint of the same task into a
@@ -779,6 +808,28 @@ pub fn train(
                 .into(),
         ));
     }
+    let end = options.stop_after.map_or(cfg.training.steps, |s| s.min(cfg.training.steps));
+    if resuming {
+        // a training already done (a sweep's rerun): checked against its config and the demo
+        // files, without decoding the demos (seconds, not the minutes and gigabytes of a load)
+        let meta = checkpoint::load_meta(out_dir)?;
+        if meta.steps_done >= end {
+            check_resumable(&meta, cfg, &demo_files_hash(folders)?.0, out_dir)?;
+            let data = meta.data.expect("check_resumable: the checkpoint records its demos");
+            return Ok(TrainSummary {
+                out_dir: out_dir.display().to_string(),
+                steps_done: meta.steps_done,
+                resumed_from: meta.steps_done,
+                samples: data.samples,
+                episodes: data.episodes,
+                data_hash: data.hash,
+                seconds: 0.0,
+                last_losses: meta.last_losses.unwrap_or_default(),
+                workspace: meta.workspace,
+                loaded_samples: false,
+            });
+        }
+    }
     let (set, info) = TrainSet::load(cfg, folders)?;
     let workspace = set.workspace;
 
@@ -802,22 +853,7 @@ pub fn train(
                 meta.steps_done
             )));
         }
-        let mut same = meta.config.clone();
-        same.training.steps = cfg.training.steps;
-        if &same != cfg {
-            return Err(PolicyError::Checkpoint(format!(
-                "{}: holds a checkpoint of another config (only training.steps may change on resume); train into another folder",
-                out_dir.display()
-            )));
-        }
-        if meta.data.as_ref().map(|d| &d.hash) != Some(&info.hash) {
-            return Err(PolicyError::Checkpoint(format!(
-                "{}: was trained on other demos (data hash {:?}, these are {}); train into another folder",
-                out_dir.display(),
-                meta.data.as_ref().map(|d| d.hash.clone()),
-                info.hash
-            )));
-        }
+        check_resumable(&meta, cfg, &info.hash, out_dir)?;
         let has_head = cfg.has_keypose_head();
         let unmatched = checkpoint::copy_into(&policy.vs, &checkpoint::read_tensors(&checkpoint::weights_path(out_dir), meta.format, has_head)?)?;
         if !unmatched.missing.is_empty() {
@@ -832,7 +868,6 @@ pub fn train(
     let log_path = out_dir.join("train_log.jsonl");
 
     let t0 = Instant::now();
-    let end = options.stop_after.map_or(cfg.training.steps, |s| s.min(cfg.training.steps));
     let mut last = BTreeMap::new();
     let mut meta = CheckpointMeta {
         format: checkpoint::FORMAT,
@@ -894,6 +929,7 @@ pub fn train(
         seconds: t0.elapsed().as_secs_f64(),
         last_losses: last,
         workspace,
+        loaded_samples: true,
     })
 }
 
