@@ -5,8 +5,9 @@ For each count N, `harness sweep SPEC --tasks TASK --methods ... --demos N --out
 (resumable: a rerun keeps every finished demo, checkpoint and episode), N demos on seeds
 0..N-1 (so a smaller set is the start of a larger one), the spec's training steps and test
 episodes. Nothing is chosen on any seed: the budgets are the spec's, fixed before the curve.
-Then OUT/curve.csv (one row per count and method: successes, Wilson 95%, McNemar against
-the first method at the same count) and OUT/curve.png. `--reference N=CSV` adds a point
+Then OUT/curve.csv (one row per count and method: successes, Wilson 95%, exact McNemar
+against the first method at the same count and against the same method at the fewest demos:
+the counts share their test seeds) and OUT/curve.png. `--reference N=CSV` adds a point
 already measured with the same spec at N demos from a report's per_task.csv (e.g. the lead
 benchmark's 100 demos), marked as such in the CSV.
 
@@ -62,12 +63,26 @@ def reference_rows(spec_ref: str, task: str, methods: list[str]) -> list[dict]:
                 k, n = int(r["k"]), int(r["n"])
                 lo, hi = stats.wilson_interval(k, n)
                 rows.append({"demos": int(count), "method": r["method"], "k": k, "n": n, "rate": k / n, "lo": lo,
-                             "hi": hi, "a_only": "", "b_only": "", "mcnemar_p": "", "source": path})
+                             "hi": hi, "source": path})
     return rows
 
 
+def paired(a: dict[int, bool], b: dict[int, bool]) -> tuple[int, int, float] | None:
+    """(episodes only a solved, only b solved, exact McNemar p) over their shared seeds."""
+    shared = sorted(set(a) & set(b))
+    if not shared:
+        return None
+    a_only = sum(a[s] and not b[s] for s in shared)
+    b_only = sum(b[s] and not a[s] for s in shared)
+    return a_only, b_only, stats.mcnemar_exact(a_only, b_only)
+
+
 def curve_rows(out: Path, task: str, methods: list[str], counts: list[int]) -> list[dict]:
+    """Per count and method: k / n, Wilson 95%; paired with the first method at the same count
+    (a_only: episodes only the first method solved), and with the same method at the fewest
+    demos (fewest_only: episodes only that smaller set's checkpoint solved)."""
     rows = []
+    fewest = {}
     for count in sorted(counts):
         store = out / f"d{count}" / "results.sqlite"
         first = outcomes(store, task, methods[0])
@@ -77,13 +92,12 @@ def curve_rows(out: Path, task: str, methods: list[str], counts: list[int]) -> l
                 continue
             k, n = sum(got.values()), len(got)
             lo, hi = stats.wilson_interval(k, n)
-            row = {"demos": count, "method": method, "k": k, "n": n, "rate": k / n, "lo": lo, "hi": hi,
-                   "a_only": "", "b_only": "", "mcnemar_p": "", "source": str(store)}
-            shared = sorted(set(first) & set(got))
-            if method != methods[0] and shared:
-                a_only = sum(first[s] and not got[s] for s in shared)
-                b_only = sum(got[s] and not first[s] for s in shared)
-                row.update(a_only=a_only, b_only=b_only, mcnemar_p=stats.mcnemar_exact(a_only, b_only))
+            row = {"demos": count, "method": method, "k": k, "n": n, "rate": k / n, "lo": lo, "hi": hi, "source": str(store)}
+            if method != methods[0] and (p := paired(first, got)):
+                row.update(a_only=p[0], b_only=p[1], mcnemar_p=p[2])
+            if method in fewest and (p := paired(fewest[method], got)):
+                row.update(fewest_only=p[0], this_only=p[1], p_vs_fewest=p[2])
+            fewest.setdefault(method, got)
             rows.append(row)
     return rows
 
@@ -141,14 +155,16 @@ def main() -> int:
     rows.sort(key=lambda r: (r["demos"], methods.index(r["method"])))
     with open(out / "curve.csv", "w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=["demos", "method", "k", "n", "rate", "lo", "hi", "a_only", "b_only",
-                                          "mcnemar_p", "source"])
+                                          "mcnemar_p", "fewest_only", "this_only", "p_vs_fewest", "source"])
         w.writeheader()
         w.writerows(rows)
     if rows:
         plot(rows, args.task, out / "curve.png")
+    fewest = min(args.counts)
     for r in rows:
         print(f"{r['demos']:>4} demos  {r['method']:<18} {r['k']}/{r['n']}  ({r['lo']:.0%}-{r['hi']:.0%})"
-              + (f"  vs {methods[0]}: {r['a_only']}:{r['b_only']} p={r['mcnemar_p']:.3g}" if r["mcnemar_p"] != "" else ""))
+              + (f"  vs {methods[0]}: {r['a_only']}:{r['b_only']} p={r['mcnemar_p']:.3g}" if "mcnemar_p" in r else "")
+              + (f"  vs {fewest} demos: {r['fewest_only']}:{r['this_only']} p={r['p_vs_fewest']:.3g}" if "p_vs_fewest" in r else ""))
     return 0
 
 
