@@ -32,7 +32,7 @@ from pathlib import Path
 
 from harness import results as store
 from harness.methods import METHOD_ORDER
-from harness.stats import mcnemar_exact
+from harness.stats import discordant, mcnemar_exact
 from harness.stats import wilson_interval
 
 EPISODE = ("variation", "episode_index", "seed")  # within a task and camera setting: the same initial state
@@ -106,8 +106,7 @@ def rank(rows: list[dict]) -> list[dict]:
         ranked.sort(key=lambda e: (-k[e], _method_rank(e.method), e))
         top = ranked[0]
         for e in ranked:
-            b = sum(entries[top][ep] and not entries[e][ep] for ep in episodes)
-            c = sum(entries[e][ep] and not entries[top][ep] for ep in episodes)
+            b, c = discordant(entries[top], entries[e], episodes)
             lo, hi = wilson_interval(k[e], len(episodes))
             out.append({"task": task, "camera": camera, "rank": 1 + sum(k[o] > k[e] for o in ranked),
                         "method": e.method, "preset": e.preset, "train_seed": e.train_seed, "store": e.store,

@@ -25,6 +25,12 @@ def mcnemar_exact(b: int, c: int) -> float:
     return 1.0 if n == 0 else float(binomtest(b, n, 0.5).pvalue)
 
 
+def discordant(a: dict, b: dict, episodes) -> tuple[int, int]:
+    """The discordant counts (b, c of McNemar) of two entries' outcomes ({episode: success})
+    over `episodes`: solved by a only, solved by b only."""
+    return sum(a[e] and not b[e] for e in episodes), sum(b[e] and not a[e] for e in episodes)
+
+
 def paired_difference(b: int, c: int, n: int) -> tuple[float, float, float]:
     """Difference of paired success rates (b - c) / n with a 95% Wald interval."""
     if n == 0:

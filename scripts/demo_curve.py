@@ -44,36 +44,36 @@ def sweep(spec: str, task: str, methods: list[str], count: int, out: Path, log: 
     return json.loads(r.stdout.strip().splitlines()[-1])
 
 
-def outcomes(store: Path, task: str, method: str) -> dict[int, bool]:
-    """seed -> success (success_once, as the report counts it), for the default cameras."""
-    if not store.exists():
-        return {}
-    return {r["seed"]: bool(r["success_once"]) for r in results.rows(store)
-            if r["task"] == task and r["method"] == method and r["camera"] == "default"}
+def outcomes(store: Path, task: str) -> dict[str, dict[int, bool]]:
+    """method -> seed -> success (success_once, as the report counts it), default cameras."""
+    by_method: dict[str, dict[int, bool]] = {}
+    if store.exists():
+        for r in results.rows(store):
+            if r["task"] == task and r["camera"] == "default":
+                by_method.setdefault(r["method"], {})[r["seed"]] = bool(r["success_once"])
+    return by_method
+
+
+def point(count: int, method: str, k: int, n: int, source: str) -> dict:
+    lo, hi = stats.wilson_interval(k, n)
+    return {"demos": count, "method": method, "k": k, "n": n, "rate": k / n, "lo": lo, "hi": hi, "source": source}
 
 
 def reference_rows(spec_ref: str, task: str, methods: list[str]) -> list[dict]:
     count, _, path = spec_ref.partition("=")
     if not count.isdigit() or not path:
         raise SystemExit(f"--reference {spec_ref!r}: expected N=PATH (a report's per_task.csv)")
-    rows = []
     with open(path) as f:
-        for r in csv.DictReader(f):
-            if r["task"] == task and r["method"] in methods and r["camera"] == "default":
-                k, n = int(r["k"]), int(r["n"])
-                lo, hi = stats.wilson_interval(k, n)
-                rows.append({"demos": int(count), "method": r["method"], "k": k, "n": n, "rate": k / n, "lo": lo,
-                             "hi": hi, "source": path})
-    return rows
+        return [point(int(count), r["method"], int(r["k"]), int(r["n"]), path) for r in csv.DictReader(f)
+                if r["task"] == task and r["method"] in methods and r["camera"] == "default"]
 
 
 def paired(a: dict[int, bool], b: dict[int, bool]) -> tuple[int, int, float] | None:
     """(episodes only a solved, only b solved, exact McNemar p) over their shared seeds."""
-    shared = sorted(set(a) & set(b))
+    shared = set(a) & set(b)
     if not shared:
         return None
-    a_only = sum(a[s] and not b[s] for s in shared)
-    b_only = sum(b[s] and not a[s] for s in shared)
+    a_only, b_only = stats.discordant(a, b, shared)
     return a_only, b_only, stats.mcnemar_exact(a_only, b_only)
 
 
@@ -85,14 +85,13 @@ def curve_rows(out: Path, task: str, methods: list[str], counts: list[int]) -> l
     fewest = {}
     for count in sorted(counts):
         store = out / f"d{count}" / "results.sqlite"
-        first = outcomes(store, task, methods[0])
+        by_method = outcomes(store, task)
+        first = by_method.get(methods[0], {})
         for method in methods:
-            got = outcomes(store, task, method)
+            got = by_method.get(method)
             if not got:
                 continue
-            k, n = sum(got.values()), len(got)
-            lo, hi = stats.wilson_interval(k, n)
-            row = {"demos": count, "method": method, "k": k, "n": n, "rate": k / n, "lo": lo, "hi": hi, "source": str(store)}
+            row = point(count, method, sum(got.values()), len(got), str(store))
             if method != methods[0] and (p := paired(first, got)):
                 row.update(a_only=p[0], b_only=p[1], mcnemar_p=p[2])
             if method in fewest and (p := paired(fewest[method], got)):
@@ -142,8 +141,7 @@ def main() -> int:
         raise SystemExit("--counts: every count must be positive")
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    # the sweep's planner trains chained_diffuser from act3d_planner's head: keep it in the sweep
-    methods = list(dict.fromkeys(args.methods))
+    methods = list(dict.fromkeys(args.methods))  # each once, in the order given
     if not args.report_only:
         for count in args.counts:
             summary = sweep(args.spec, args.task, methods, count, out / f"d{count}", out / "curve.log")

@@ -809,11 +809,24 @@ pub fn train(
         ));
     }
     let end = options.stop_after.map_or(cfg.training.steps, |s| s.min(cfg.training.steps));
-    if resuming {
+    // the checkpoint already in out_dir, read once
+    let existing = if out_dir.join(checkpoint::META).exists() || out_dir.join("config.next.json").exists() {
+        let meta = checkpoint::load_meta(out_dir)?;
+        if !options.resume {
+            return Err(PolicyError::Checkpoint(format!(
+                "{}: already holds a checkpoint ({} steps); resume it or train into another folder",
+                out_dir.display(),
+                meta.steps_done
+            )));
+        }
+        Some(meta)
+    } else {
+        None
+    };
+    let existing = match existing {
         // a training already done (a sweep's rerun): checked against its config and the demo
         // files, without decoding the demos (seconds, not the minutes and gigabytes of a load)
-        let meta = checkpoint::load_meta(out_dir)?;
-        if meta.steps_done >= end {
+        Some(meta) if meta.steps_done >= end => {
             check_resumable(&meta, cfg, &demo_files_hash(folders)?.0, out_dir)?;
             let data = meta.data.expect("check_resumable: the checkpoint records its demos");
             return Ok(TrainSummary {
@@ -829,7 +842,8 @@ pub fn train(
                 loaded_samples: false,
             });
         }
-    }
+        unfinished => unfinished,
+    };
     let (set, info) = TrainSet::load(cfg, folders)?;
     let workspace = set.workspace;
 
@@ -844,15 +858,7 @@ pub fn train(
     }
     let mut opt = AdamW::new(&policy.vs, cfg.training.learning_rate, cfg.training.weight_decay);
     let mut start_step = 0;
-    if out_dir.join(checkpoint::META).exists() || out_dir.join("config.next.json").exists() {
-        let meta = checkpoint::load_meta(out_dir)?;
-        if !options.resume {
-            return Err(PolicyError::Checkpoint(format!(
-                "{}: already holds a checkpoint ({} steps); resume it or train into another folder",
-                out_dir.display(),
-                meta.steps_done
-            )));
-        }
+    if let Some(meta) = existing {
         check_resumable(&meta, cfg, &info.hash, out_dir)?;
         let has_head = cfg.has_keypose_head();
         let unmatched = checkpoint::copy_into(&policy.vs, &checkpoint::read_tensors(&checkpoint::weights_path(out_dir), meta.format, has_head)?)?;
