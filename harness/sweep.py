@@ -60,7 +60,7 @@ def run_job(job: Job) -> dict:
 
             for key, value in a["overrides"].items():
                 apply_override(cfg, f"{key}={json.dumps(value)}")
-        summary = cp.train(cfg, [a["demos"]], a["out"], commit=git_commit(), init_from=a["init_from"])
+        summary = cp.train(cfg, a["demos"], a["out"], commit=git_commit(), init_from=a["init_from"])
         info = {"steps_done": summary["steps_done"], "resumed_from": summary["resumed_from"]}
     elif job.kind == "eval":
         from harness import episodes
@@ -358,6 +358,9 @@ def restrict(spec: Spec | Ablation, tasks=None, methods=None, demos=None, out=No
         outside = [t for t in tasks if t not in spec.tasks]
         if outside:
             raise ValueError(f"--tasks {' '.join(outside)}: not among the spec's tasks ({', '.join(spec.tasks)})")
+        if isinstance(spec, Spec) and spec.multi_task and set(tasks) != set(spec.tasks) and not out:
+            raise ValueError(f"--tasks {' '.join(tasks)}: this spec's multi-task model learns from all its tasks' demos "
+                             f"({', '.join(spec.tasks)}); fewer tasks make another model: give --out too")
         spec.tasks = [t for t in spec.tasks if t in tasks]
     if isinstance(spec, Ablation):
         if methods or demos is not None or out:

@@ -27,6 +27,15 @@ The spec is TOML:
     [task_overrides.close_door.act3d_planner]  # optional: overrides for one method on one task (applied last)
     "ghost.language_layers" = 2
 
+`extends = "benchmarks/lead.toml"` takes another benchmark spec's keys, and the file's own
+replace them (each whole: a table given is the whole table); the base's task_steps and
+task_overrides keep only this spec's tasks.
+
+`multi_task = true` trains one model per (method, training seed) on the demos of all the
+spec's tasks together, conditioned on each demo's instruction (as the paper's real-world
+model), and evaluates it on each task; its checkpoints are in out/checkpoints/multi_task/.
+A multi-task spec has no task_steps or task_overrides: one model has one config.
+
 An ablation spec (it has a `factor`) varies one setting of one method on some tasks of a
 benchmark spec (`base`), reusing that benchmark's demos and trained checkpoints:
 
@@ -66,9 +75,39 @@ def _read_toml(path: str | Path) -> dict:
         raise ValueError(f"{path}: cannot read the sweep spec ({e})") from e
 
 
-def _read_spec(path: str | Path, cls) -> dict:
-    """A spec file's TOML, with its keys checked against the fields of `cls`."""
-    raw = _read_toml(path)
+def _with_extends(path: str | Path, raw: dict, seen: tuple = ()) -> dict:
+    """A benchmark spec's keys over those of the spec it `extends` (a path, as `base` is):
+    each key given replaces the base's whole value; the base's tables keyed by task or
+    method keep only the spec's tasks and methods."""
+    if "extends" not in raw:
+        return raw
+    base_path = raw["extends"]
+    seen = seen + (Path(path).resolve(),)
+    if not isinstance(base_path, str) or Path(base_path).resolve() in seen:
+        raise ValueError(f"{path}: extends: expected the path of another benchmark spec (not one that extends it back)")
+    base = _read_toml(base_path)
+    if "factor" in base:
+        raise ValueError(f"{path}: extends {base_path}, an ablation spec; a benchmark spec extends a benchmark spec")
+    merged = {**_with_extends(base_path, base, seen), **{k: v for k, v in raw.items() if k != "extends"}}
+    tasks, methods = merged.get("tasks", []), merged.get("methods", [])
+
+    def keep(table, names):
+        return {k: v for k, v in table.items() if k in names} if isinstance(table, dict) else table
+
+    for key in ("steps", "method_overrides"):
+        if key not in raw and key in merged:
+            merged[key] = keep(merged[key], methods)
+    for key in ("task_steps", "task_overrides"):
+        if key not in raw and isinstance(merged.get(key), dict):
+            merged[key] = {t: keep(v, methods) for t, v in keep(merged[key], tasks).items()}
+            merged[key] = {t: v for t, v in merged[key].items() if v}
+    return merged
+
+
+def _read_spec(path: str | Path, cls, raw: dict | None = None) -> dict:
+    """A spec file's TOML (or `raw`, read from it), with its keys checked against the
+    fields of `cls`."""
+    raw = _read_toml(path) if raw is None else raw
     fields = {f.name for f in dataclasses.fields(cls)}
     unknown = set(raw) - fields
     if unknown:
@@ -113,6 +152,12 @@ class Spec:
     # config overrides for one method's training jobs on one task, applied last,
     # e.g. { pick_and_lift = { act3d_planner = { "ghost.language_layers" = 2 } } }
     task_overrides: dict = dataclasses.field(default_factory=dict)
+    # one model per (method, training seed) for all the tasks (MULTI_TASK), instead of one per task
+    multi_task: bool = False
+
+    def model_of(self, task: str) -> str:
+        """Whose model evaluates `task`: the task's own, or the spec's one multi-task model."""
+        return MULTI_TASK if self.multi_task else task
 
     def steps_for(self, task: str, method: str) -> int | None:
         """Training steps of `method` on `task`: the task's own, else the method's, else the
@@ -129,7 +174,7 @@ class Spec:
     def load(path: str | Path) -> "Spec":
         from tasks import registry
 
-        spec = Spec(**_read_spec(path, Spec))
+        spec = Spec(**_read_spec(path, Spec, _with_extends(path, _read_toml(path))))
         if spec.preset not in PRESETS:
             raise ValueError(f"{path}: preset {spec.preset!r}; presets: {', '.join(PRESETS)}")
         for t in spec.tasks:
@@ -149,6 +194,11 @@ class Spec:
         from tasks.expert import Perturbation
 
         learned = [m for m in spec.methods if m != "expert"]
+        if not isinstance(spec.multi_task, bool):
+            raise ValueError(f"{path}: multi_task: expected true or false")
+        if spec.multi_task and (spec.task_steps or spec.task_overrides):
+            raise ValueError(f"{path}: a multi_task spec trains one model for all its tasks, so it has no task_steps or "
+                             "task_overrides; set steps / method_overrides for every task at once")
         for task, steps in spec.task_steps.items():
             if task not in spec.tasks or not isinstance(steps, dict) or any(
                     m not in learned or not isinstance(n, int) or isinstance(n, bool) or n <= 0 for m, n in steps.items()):
@@ -202,14 +252,36 @@ class Job:
 
 
 HEAD_METHODS = ("chained_diffuser", "act3d_regression")  # trained from the act3d_planner keypose head
+# the name a multi-task spec's models go by in checkpoint folders and job names (no task has it)
+MULTI_TASK = "multi_task"
 
 
-def checkpoint_dir(out: str | Path, task: str, method: str, seed: int) -> str:
-    return str(Path(out) / "checkpoints" / task / method / f"seed{seed}")
+def checkpoint_dir(out: str | Path, model: str, method: str, seed: int) -> str:
+    """Where a training job writes: `model` is a task, or MULTI_TASK."""
+    return str(Path(out) / "checkpoints" / model / method / f"seed{seed}")
 
 
-def train_job_name(task: str, method: str, seed: int) -> str:
-    return f"train {task} {method} seed{seed}"
+def train_job_name(model: str, method: str, seed: int) -> str:
+    return f"train {model} {method} seed{seed}"
+
+
+def _train_jobs(spec: Spec, model: str, tasks: list[str], learned: list[str], out: Path) -> list[Job]:
+    """The training jobs of one model (a task's, or MULTI_TASK's on all the tasks' demos)."""
+    jobs = []
+    demos = [str(out / "demos" / t) for t in tasks]
+    for seed in spec.train_seeds:
+        for method in learned:
+            after = [f"demos {t}" for t in tasks]
+            init_from = None
+            if method in HEAD_METHODS and "act3d_planner" in learned:
+                # reuse the trained keypose head instead of retraining it
+                init_from = checkpoint_dir(out, model, "act3d_planner", seed)
+                after.append(train_job_name(model, "act3d_planner", seed))
+            jobs.append(Job("train", train_job_name(model, method, seed),
+                            {"task": model, "method": method, "preset": spec.preset, "seed": seed, "demos": demos,
+                             "out": checkpoint_dir(out, model, method, seed), "steps": spec.steps_for(model, method),
+                             "init_from": init_from, "overrides": spec.overrides_for(model, method)}, after))
+    return jobs
 
 
 def plan(spec: Spec) -> list[Job]:
@@ -219,38 +291,34 @@ def plan(spec: Spec) -> list[Job]:
     jobs = []
     learned = [m for m in spec.methods if m != "expert"]
     resolution = cp.default_config(spec.preset)["image_size"]  # the demos' images: the preset's
-    for task in spec.tasks:
-        demos = str(out / "demos" / task)
-        if learned:
-            jobs.append(Job("demos", f"demos {task}", {"task": task, "episodes": spec.demos, "out": demos,
+    if spec.multi_task:
+        for task in spec.tasks if learned else []:
+            jobs.append(Job("demos", f"demos {task}", {"task": task, "episodes": spec.demos, "out": str(out / "demos" / task),
                                                        "resolution": resolution, "perturbation": spec.demo_perturbation,
                                                        "keyframe_views": spec.demo_keyframe_views}, []))
-        for seed in spec.train_seeds:
-            for method in learned:
-                after = [f"demos {task}"]
-                init_from = None
-                if method in HEAD_METHODS and "act3d_planner" in learned:
-                    # reuse the trained keypose head instead of retraining it
-                    init_from = checkpoint_dir(out, task, "act3d_planner", seed)
-                    after.append(train_job_name(task, "act3d_planner", seed))
-                jobs.append(Job("train", train_job_name(task, method, seed),
-                                {"task": task, "method": method, "preset": spec.preset, "seed": seed, "demos": demos,
-                                 "out": checkpoint_dir(out, task, method, seed), "steps": spec.steps_for(task, method),
-                                 "init_from": init_from, "overrides": spec.overrides_for(task, method)}, after))
+        jobs += _train_jobs(spec, MULTI_TASK, spec.tasks, learned, out)
+    for task in spec.tasks:
+        model = spec.model_of(task)
+        if not spec.multi_task:
+            if learned:
+                jobs.append(Job("demos", f"demos {task}", {"task": task, "episodes": spec.demos, "out": str(out / "demos" / task),
+                                                           "resolution": resolution, "perturbation": spec.demo_perturbation,
+                                                           "keyframe_views": spec.demo_keyframe_views}, []))
+            jobs += _train_jobs(spec, task, [task], learned, out)
         from tasks import registry
 
         cameras = [c for c in spec.cameras if c == "default" or registry.task_class(task).GROUP in spec.perturb_groups]
         for method in spec.methods:
             seeds = [None] if method == "expert" else spec.train_seeds
             for seed in seeds:
-                ckpt = None if method == "expert" else checkpoint_dir(out, task, method, seed)
+                ckpt = None if method == "expert" else checkpoint_dir(out, model, method, seed)
                 for camera in cameras:
                     tag = "" if seed is None else f" seed{seed}"
                     jobs.append(Job("eval", f"eval {task} {method}{tag} {camera}",
                                     {"task": task, "method": method, "checkpoint": ckpt, "episodes": spec.episodes,
                                      "camera_perturb": camera == "perturbed", "results": str(out / "results.sqlite"),
                                      "seed_start": spec.seed_start, "macro_budget": spec.macro_budget},
-                                    [] if seed is None else [train_job_name(task, method, seed)]))
+                                    [] if seed is None else [train_job_name(model, method, seed)]))
     return jobs
 
 
@@ -281,6 +349,9 @@ class Ablation:
         base = ab.base_spec()
         if ab.method not in LEARNED_METHODS:
             raise ValueError(f"{path}: method {ab.method!r}; an ablation varies a learned method: {', '.join(LEARNED_METHODS)}")
+        if base.multi_task:
+            raise ValueError(f"{path}: the base spec {ab.base} trains one multi-task model; an ablation varies per-task "
+                             "models (use a benchmark spec without multi_task as its base)")
         if ab.method not in base.methods:
             raise ValueError(f"{path}: the base spec {ab.base} does not train {ab.method}")
         outside = [t for t in ab.tasks if t not in base.tasks]
@@ -342,7 +413,7 @@ def plan_ablation(ab: Ablation) -> list[Job]:
                     deps.append(train_job_name(task, "act3d_planner", seed))
                 after = f"train {task} {arm}"
                 jobs.append(Job("train", after, {"task": task, "method": ab.method, "preset": base.preset, "seed": seed,
-                                                 "demos": str(Path(base.out) / "demos" / task), "out": ckpt,
+                                                 "demos": [str(Path(base.out) / "demos" / task)], "out": ckpt,
                                                  "steps": ab.steps or base.steps_for(task, ab.method), "init_from": init_from,
                                                  "overrides": {**base.overrides_for(task, ab.method), ab.factor: value}}, deps))
             jobs.append(Job("eval", f"eval {task} {arm} {ab.camera}",

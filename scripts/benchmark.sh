@@ -15,11 +15,14 @@ case "$PRESET" in
   cpu) REPORT=results; TITLE="ChainedDiffuser benchmark (cpu preset)"; LABEL="";;
   paper) REPORT=results/paper; TITLE="ChainedDiffuser benchmark (paper preset)"; LABEL="";;
   lead) REPORT=results/lead; TITLE="ChainedDiffuser lead benchmark (six tasks, cpu preset, the learning curves' recipe)"; LABEL="";;
-  *) echo "unknown PRESET '$PRESET'; use smoke, cpu, paper or lead" >&2; exit 2;;
+  multitask) REPORT=results/multitask; TITLE="One multi-task model for open_fridge and push_button (the lead recipe, 20 demos each)"; LABEL="";;
+  *) echo "unknown PRESET '$PRESET'; use smoke, cpu, paper, lead or multitask" >&2; exit 2;;
 esac
 SPEC=benchmarks/$PRESET.toml
-OUT=$(.venv/bin/python -c "import tomllib,sys; print(tomllib.load(open('$SPEC','rb'))['out'])")
-DEMOS=$(.venv/bin/python -c "import tomllib,sys; print(tomllib.load(open('$SPEC','rb'))['demos'])")
+# the spec as the sweep reads it (a spec may take keys from the one it extends)
+read_spec() { .venv/bin/python -c "from harness import sweep_plan; s = sweep_plan.load('$SPEC'); print($1)"; }
+OUT=$(read_spec s.out)
+DEMOS=$(read_spec s.demos)
 TASK_ARGS=()
 if [ -n "${TASKS:-}" ]; then TASK_ARGS=(--tasks $TASKS); fi
 echo "[benchmark] preset $PRESET: doctor, sweep $SPEC ${TASKS:+(tasks: $TASKS)}, report into $REPORT"
@@ -31,16 +34,17 @@ WALL=$(( $(date +%s) - START ))
 # the command that makes the whole store: a run restricted to some tasks resumes a store that
 # may hold others from earlier runs, so name every task the store holds (in the spec's order)
 STORED=$(.venv/bin/python - "$SPEC" "$OUT/results.sqlite" <<'PY'
-import sqlite3, sys, tomllib
+import sqlite3, sys
+from harness import sweep_plan
 spec, store = sys.argv[1], sys.argv[2]
 try:
     held = {t for (t,) in sqlite3.connect(store).execute("select distinct task from episodes")}
 except sqlite3.Error:
     held = set()
-print(" ".join(t for t in tomllib.load(open(spec, "rb"))["tasks"] if t in held))
+print(" ".join(t for t in sweep_plan.load(spec).tasks if t in held))
 PY
 )
-ALL=$(.venv/bin/python -c "import tomllib; print(' '.join(tomllib.load(open('$SPEC','rb'))['tasks']))")
+ALL=$(read_spec "' '.join(s.tasks)")
 if [ -n "${TASKS:-}" ] && [ "$STORED" != "$ALL" ]; then CMD="make benchmark PRESET=$PRESET TASKS=\"${STORED:-$TASKS}\""; else CMD="make benchmark PRESET=$PRESET"; fi
 $HARNESS report "$OUT/results.sqlite" --out "$REPORT" --title "$TITLE" ${LABEL:+--label "$LABEL"} --demos "$DEMOS" \
   --command-line "$CMD"

@@ -33,4 +33,4 @@ def test_smoke_benchmark_runs_the_whole_pipeline_and_reports():
 
 def test_unknown_preset_is_refused():
     out = subprocess.run(["bash", "scripts/benchmark.sh", "huge"], cwd=ROOT, capture_output=True, text=True, timeout=60)
-    assert out.returncode == 2 and "smoke, cpu, paper or lead" in out.stderr
+    assert out.returncode == 2 and "smoke, cpu, paper, lead or multitask" in out.stderr
