@@ -28,8 +28,9 @@ The spec is TOML:
     "ghost.language_layers" = 2
 
 `extends = "benchmarks/lead.toml"` takes another benchmark spec's keys, and the file's own
-replace them (each whole: a table given is the whole table); the base's task_steps and
-task_overrides keep only this spec's tasks.
+replace them (each whole: a table given is the whole table); the base's tables keyed by
+task or method (steps, method_overrides, task_steps, task_overrides) keep only this spec's
+tasks and methods.
 
 `multi_task = true` trains one model per (method, training seed) on the demos of all the
 spec's tasks together, conditioned on each demo's instruction (as the paper's real-world
@@ -291,20 +292,18 @@ def plan(spec: Spec) -> list[Job]:
     jobs = []
     learned = [m for m in spec.methods if m != "expert"]
     resolution = cp.default_config(spec.preset)["image_size"]  # the demos' images: the preset's
-    if spec.multi_task:
-        for task in spec.tasks if learned else []:
-            jobs.append(Job("demos", f"demos {task}", {"task": task, "episodes": spec.demos, "out": str(out / "demos" / task),
-                                                       "resolution": resolution, "perturbation": spec.demo_perturbation,
-                                                       "keyframe_views": spec.demo_keyframe_views}, []))
-        jobs += _train_jobs(spec, MULTI_TASK, spec.tasks, learned, out)
+
+    def demo_job(task: str) -> Job:
+        return Job("demos", f"demos {task}", {"task": task, "episodes": spec.demos, "out": str(out / "demos" / task),
+                                              "resolution": resolution, "perturbation": spec.demo_perturbation,
+                                              "keyframe_views": spec.demo_keyframe_views}, [])
+
+    if spec.multi_task and learned:
+        jobs += [demo_job(task) for task in spec.tasks] + _train_jobs(spec, MULTI_TASK, spec.tasks, learned, out)
     for task in spec.tasks:
         model = spec.model_of(task)
-        if not spec.multi_task:
-            if learned:
-                jobs.append(Job("demos", f"demos {task}", {"task": task, "episodes": spec.demos, "out": str(out / "demos" / task),
-                                                           "resolution": resolution, "perturbation": spec.demo_perturbation,
-                                                           "keyframe_views": spec.demo_keyframe_views}, []))
-            jobs += _train_jobs(spec, task, [task], learned, out)
+        if not spec.multi_task and learned:
+            jobs += [demo_job(task)] + _train_jobs(spec, task, [task], learned, out)
         from tasks import registry
 
         cameras = [c for c in spec.cameras if c == "default" or registry.task_class(task).GROUP in spec.perturb_groups]
