@@ -19,10 +19,19 @@ case "$PRESET" in
   *) echo "unknown PRESET '$PRESET'; use smoke, cpu, paper, lead or multitask" >&2; exit 2;;
 esac
 SPEC=benchmarks/$PRESET.toml
-# the spec as the sweep reads it (a spec may take keys from the one it extends)
-read_spec() { .venv/bin/python -c "from harness import sweep_plan; s = sweep_plan.load('$SPEC'); print($1)"; }
-OUT=$(read_spec s.out)
-DEMOS=$(read_spec s.demos)
+# the spec as the sweep reads it (a spec may take keys from the one it extends), read once: its out folder,
+# demos per task and tasks, one per line
+FACTS=$(.venv/bin/python - "$SPEC" <<'PY'
+import sys
+from harness import sweep_plan
+try:
+    s = sweep_plan.load(sys.argv[1])
+except ValueError as e:
+    sys.exit(f"error: {e}")
+print(s.out, s.demos, " ".join(s.tasks), sep="\n")
+PY
+)
+{ read -r OUT; read -r DEMOS; read -r ALL; } <<<"$FACTS"
 TASK_ARGS=()
 if [ -n "${TASKS:-}" ]; then TASK_ARGS=(--tasks $TASKS); fi
 echo "[benchmark] preset $PRESET: doctor, sweep $SPEC ${TASKS:+(tasks: $TASKS)}, report into $REPORT"
@@ -33,18 +42,16 @@ $HARNESS sweep "$SPEC" "${TASK_ARGS[@]}" || STATUS=$?
 WALL=$(( $(date +%s) - START ))
 # the command that makes the whole store: a run restricted to some tasks resumes a store that
 # may hold others from earlier runs, so name every task the store holds (in the spec's order)
-STORED=$(.venv/bin/python - "$SPEC" "$OUT/results.sqlite" <<'PY'
+STORED=$(.venv/bin/python - "$OUT/results.sqlite" "$ALL" <<'PY'
 import sqlite3, sys
-from harness import sweep_plan
-spec, store = sys.argv[1], sys.argv[2]
+store, tasks = sys.argv[1], sys.argv[2].split()
 try:
     held = {t for (t,) in sqlite3.connect(store).execute("select distinct task from episodes")}
 except sqlite3.Error:
     held = set()
-print(" ".join(t for t in sweep_plan.load(spec).tasks if t in held))
+print(" ".join(t for t in tasks if t in held))
 PY
 )
-ALL=$(read_spec "' '.join(s.tasks)")
 if [ -n "${TASKS:-}" ] && [ "$STORED" != "$ALL" ]; then CMD="make benchmark PRESET=$PRESET TASKS=\"${STORED:-$TASKS}\""; else CMD="make benchmark PRESET=$PRESET"; fi
 $HARNESS report "$OUT/results.sqlite" --out "$REPORT" --title "$TITLE" ${LABEL:+--label "$LABEL"} --demos "$DEMOS" \
   --command-line "$CMD"
