@@ -29,13 +29,17 @@ from tasks.registry import register_task
 # Front approach pitched 35 degrees down (a flatter hand cannot reach this low), fingers closing horizontally (frame y).
 # Columns: the hand's x, y, z in the cabinet frame.
 FRONT_GRASP = build.front_grasp(np.deg2rad(35.0))
-# The cup is grasped the same way, with the hand rolled either way; pitched 35 degrees
-# unless the arm reaches that with little room (a far, low cup leaves the wrist near its
-# joint limit, and the pose controller then drifts off the approach line and pushes the cup
-# away), then 45 degrees (which the insertion tolerates less well, so it is not the default).
-def cup_grasps(pitch_deg: float) -> tuple[Rotation, Rotation]:
-    r = build.front_grasp(np.deg2rad(pitch_deg))
-    return r, r * Rotation.from_euler("z", np.pi)
+# The cup is grasped from the front like the handle, with the hand rolled 180 degrees from the
+# handle's grasp: always that roll, so that every demo teaches one rotation for the grasp (the
+# expert once took whichever roll had more room, and on the right side the two differ by
+# hundredths of a radian, so its demos asked a keypose head for two rotations 180 degrees apart;
+# results/lead/NOTES.md). At the cup this roll has at least as much room as the other in 38 of
+# the first 40 scenes (within 0.05 rad in the other two). Pitched 35 degrees unless the arm
+# reaches that with little room (a far, low cup leaves the wrist near its joint limit, and the
+# pose controller then drifts off the approach line and pushes the cup away), then 45 degrees
+# (which the insertion tolerates less well, so it is not the default).
+def cup_grasp(pitch_deg: float) -> Rotation:
+    return build.front_grasp(np.deg2rad(pitch_deg)) * Rotation.from_euler("z", np.pi)
 
 
 CUP_GRASP_PITCHES = (35.0, 45.0)  # degrees, in order of preference
@@ -162,9 +166,8 @@ class PutCupInCabinet(RigTask):
         cup = self._cup_local()
         grasp = np.array([cup[0] - 0.005, cup[1], self.CUP_GRASP_Z])
         for pitch in CUP_GRASP_PITCHES:
-            margin, best = max(((reach_margin(self, build.pose_to_world(self.frame, grasp, r)), r) for r in cup_grasps(pitch)),
-                               key=lambda x: x[0])
-            if margin >= CUP_GRASP_MIN_MARGIN:
+            best = cup_grasp(pitch)
+            if reach_margin(self, build.pose_to_world(self.frame, grasp, best)) >= CUP_GRASP_MIN_MARGIN:
                 break
         to_world = lambda p: build.pose_to_world(self.frame, p, best)  # noqa: E731
         yield expert.Plan(to_world(grasp + [-0.10, 0.0, 0.06]))  # high: planned paths near the table drag
