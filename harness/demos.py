@@ -263,7 +263,8 @@ def record_episode(env, task: str, variation: int, seed: int, out_dir: Path, all
                                 "detour": {"distance": detour, "sign": sign, **runner.detours} if detour else None,
                                 "perturbation": {**runner.perturbation.settings(), "moves": runner.perturbations}
                                 if runner.perturbation else None,
-                                "keyframe_views": views.settings() if view_starts else None}, 0)
+                                "keyframe_views": views.settings() if view_starts else None,
+                                "task_source": registry.task_source(task)}, 0)
         w.add(S.TOPIC_INSTRUCTION, {"text": u.instruction, "encoder": encoder.name, "tokens": int(feats.shape[0]),
                                     "features": int(feats.shape[1]), "token_features": S.b64(feats.astype("<f4")),
                                     "mask": [bool(m) for m in mask]}, 0)
@@ -320,7 +321,9 @@ def _shard_worker(args):
 
 def recorded_settings(path: Path) -> dict:
     """The data settings an episode file was recorded with: {"perturbation": its
-    Perturbation settings or None, "keyframe_views": its KeyframeViews settings or None}."""
+    Perturbation settings or None, "keyframe_views": its KeyframeViews settings or None,
+    "task_source": the hash of the task's file that recorded it (registry.task_source), None
+    in files recorded before it was kept}."""
     from mcap.reader import make_reader
 
     from tasks.expert import Perturbation
@@ -330,8 +333,8 @@ def recorded_settings(path: Path) -> dict:
             key = json.loads(msg.data)
             pert, views = key.get("perturbation"), key.get("keyframe_views")
             return {"perturbation": None if pert is None else {k: pert[k] for k in Perturbation.SETTINGS},
-                    "keyframe_views": KeyframeViews.recorded(views)}
-    return {"perturbation": None, "keyframe_views": None}
+                    "keyframe_views": KeyframeViews.recorded(views), "task_source": key.get("task_source")}
+    return {"perturbation": None, "keyframe_views": None, "task_source": None}
 
 
 def record(task: str, episodes: int, out_dir: Path, seed_start: int | None = None, workers: int = 1,
@@ -345,7 +348,10 @@ def record(task: str, episodes: int, out_dir: Path, seed_start: int | None = Non
     its seed ignored: each episode's draws are seeded by the episode's seed) records
     DART-style perturbed demonstrations; None or one with every setting 0: plain demos.
     `views` (KeyframeViews) adds perturbed observations at the sample starts. A folder holds
-    one setting of both: recording other settings into it is refused."""
+    one setting of both, and demos of one version of the task's file (registry.task_source:
+    its scene and expert): recording other settings into it, or into a folder whose files
+    another version of the task recorded, is refused (files older than the hash are taken
+    as they are)."""
     if perturbation is not None and not perturbation.active:
         perturbation = None
     if views is not None and not views.active:
@@ -353,6 +359,7 @@ def record(task: str, episodes: int, out_dir: Path, seed_start: int | None = Non
     wanted = {"perturbation": None if perturbation is None else perturbation.settings(),
               "keyframe_views": None if views is None else views.settings()}
     cls = registry.task_class(task)
+    source = registry.task_source(task)
     seed_start = registry.TRAIN_SEED_START if seed_start is None else seed_start
     resolution = resolution or rig.DEFAULT_RESOLUTION
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -364,6 +371,12 @@ def record(task: str, episodes: int, out_dir: Path, seed_start: int | None = Non
         path = out_dir / episode_name(task, variation, seed)
         if path.exists() and is_complete(path):
             found = recorded_settings(path)
+            found_source = found.pop("task_source")
+            if found_source not in (None, source):
+                raise ValueError(f"{path} was recorded by another version of tasks/{task}.py (its scene or expert: "
+                                 f"file hash {found_source}, now {source}), so it would mix two "
+                                 f"tasks' demos: record into another folder, or delete this folder's {task} files to "
+                                 f"record them again")
             if found != wanted:
                 diff = [k for k in wanted if found[k] != wanted[k]]
                 raise ValueError(f"{path} was recorded with {', '.join(f'{k} {found[k]}' for k in diff)}, not "

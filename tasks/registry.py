@@ -77,6 +77,19 @@ def make_env(task: str, obs_mode: str = "none", resolution: int | None = None, c
     ), cls
 
 
+def task_source(task: str) -> str:
+    """A short hash of tasks/<task>.py, the file that holds the task's scene and expert:
+    demo files record it, so demos of another version of the task are not mixed with
+    today's (harness.demos.record refuses them). Edits elsewhere (tasks/base.py, the
+    planner) are not covered: they change every task at once."""
+    import hashlib
+    from pathlib import Path
+
+    task_class(task)  # an unknown task: the registry's own message
+    source = Path(__file__).with_name(f"{task}.py")
+    return hashlib.sha256(source.read_bytes()).hexdigest()[:12]
+
+
 def check_variation(task: str, variation: int) -> None:
     cls = task_class(task)
     if not 0 <= variation < len(cls.VARIATIONS):

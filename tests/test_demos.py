@@ -105,6 +105,25 @@ def test_record_resumes_after_kill_without_losing_or_duplicating(tmp_path):
         read_episode(p)
 
 
+def test_demos_of_another_version_of_the_task_are_not_mixed_in(demo_dir, monkeypatch):
+    """Each file records the hash of the task's file (its scene and expert); recording into
+    a folder that another version of the task filled is refused, naming both hashes."""
+    from harness import demos
+    from tasks import registry
+
+    files = sorted(demo_dir.glob("*.mcap"))
+    source = registry.task_source(TASK)
+    assert len(source) == 12 and all(demos.recorded_settings(p)["task_source"] == source for p in files)
+    kept = [o.status for o in demos.record(TASK, len(files), demo_dir, progress=False)]
+    assert kept == ["skipped"] * len(files)  # the same version: complete files are kept
+    with pytest.raises(KeyError, match="unknown task"):
+        registry.task_source("no_such_task")
+    monkeypatch.setattr(registry, "task_source", lambda task: "0123456789ab")
+    with pytest.raises(ValueError, match=f"another version of tasks/{TASK}.py.*{source}, now 0123456789ab"):
+        demos.record(TASK, len(files) + 1, demo_dir, progress=False)
+    assert sorted(demo_dir.glob("*")) == files  # nothing recorded, nothing removed
+
+
 def test_reader_rejects_empty_folder(tmp_path):
     with pytest.raises(ValueError, match="no .mcap episode files"):
         cp.read_dataset(str(tmp_path))
