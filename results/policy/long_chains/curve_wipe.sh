@@ -1,0 +1,49 @@
+#!/bin/bash
+# Issue 16: wipe_desk's head budget, judged by chained_diffuser. The expert's six-lane wipe is one segment (no
+# keyframe between the first lane's start and the last lane's end; results/lead/NOTES.md), so act3d_planner, which
+# joins keyposes with a straight line, cannot wipe whatever its head learns, and curve_head.sh's rule (act3d_planner's
+# validation successes) would read zeros. Declared before it ran:
+# 1. The lead cells: `harness sweep benchmarks/lead.toml --tasks wipe_desk --methods act3d_planner chained_diffuser`
+#    (the lead's 100 demos, the 3000-step head, chained_diffuser's 6000-step denoiser from it, 20 test episodes each).
+# 2. For the head at H = 3000, 6000, 12000 steps (the lead's head trained on: identical config and demos, constant
+#    learning rate, so resuming is training on): chained_diffuser with the lead's recipe (6000 denoiser steps from
+#    that head) and act3d_planner evaluated on 20 validation seeds (500000-500019), each H through a spec that extends
+#    benchmarks/lead.toml with seed_start = 500000 and its own out folder, runs/wipe_desk/valid_hH (the lead's demos
+#    linked in; the previous H's head copied in and resumed; at H = 3000 the lead's own two checkpoints).
+# 3. The rule: the H whose chained_diffuser solves the most validation seeds; on ties the earliest. Test seeds only in
+#    step 1. Resumable: every sweep keeps what finished; rerun the same command.
+set -euo pipefail
+cd "$(dirname "$0")/../../.."
+export PATH=$PWD/.venv/bin:$PATH VIRTUAL_ENV=$PWD/.venv
+TASK=wipe_desk
+lead=runs/benchmark/lead
+harness sweep benchmarks/lead.toml --tasks $TASK --methods act3d_planner chained_diffuser
+prev=""
+for H in 3000 6000 12000; do
+    out=runs/$TASK/valid_h$H
+    mkdir -p $out/demos $out/checkpoints/$TASK
+    [ -e $out/demos/$TASK ] || ln -s "$PWD/$lead/demos/$TASK" $out/demos/$TASK
+    head=$out/checkpoints/$TASK/act3d_planner
+    if [ ! -e $head ]; then
+        if [ $H = 3000 ]; then  # the lead's head and its chained_diffuser: the same trainings, found complete
+            cp -r $lead/checkpoints/$TASK/act3d_planner $lead/checkpoints/$TASK/chained_diffuser $out/checkpoints/$TASK/
+        else  # the previous H's head, trained on from where it stopped
+            cp -r $prev/checkpoints/$TASK/act3d_planner $out/checkpoints/$TASK/
+        fi
+    fi
+    cat > $out/spec.toml <<EOF
+# written by results/policy/long_chains/curve_wipe.sh: the lead recipe on validation seeds, head at $H steps
+extends = "benchmarks/lead.toml"
+name = "${TASK}_valid_h$H"
+tasks = ["$TASK"]
+methods = ["chained_diffuser", "act3d_planner"]
+seed_start = 500000
+out = "$out"
+task_steps = { $TASK = { act3d_planner = $H } }
+EOF
+    harness sweep $out/spec.toml
+    prev=$out
+done
+for H in 3000 6000 12000; do
+    echo "head $H steps: $(sqlite3 runs/$TASK/valid_h$H/results.sqlite "select group_concat(method || ' ' || k || ' / ' || n, ', ') from (select method, sum(success_once) k, count(*) n from episodes group by method)")"
+done
