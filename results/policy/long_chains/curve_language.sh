@@ -5,7 +5,12 @@
 # to the wrong door's handle both times: asked for the left door (seed 500000) it grasped the right door's handle (0.3 cm
 # from it) and slid that door; asked for the right (500001) it went to the left door's handle (0.3 cm) and moved the
 # hand towards the right, pushing the right door's bar open, then turned the hand for the cup (the one roll) and never
-# went down to the cup. So it does not yet read "left" / "right", as pick_and_lift's head did not read the colour. This trains the
+# went down to the cup. At 6000 steps (2 / 20 validation seeds; the door opened in 7 of 20) it still mixes the doors up:
+# seed 500002 (left) grasped the right door's handle (0.0 cm) and slid it; 500001 (right) went to the left door's handle
+# (0.9 cm) and moved the hand the right door's way; open loop on the 10 validation demos its first keypose (the approach
+# to the named door's handle; the handles are 7 cm apart) is 5.0 cm off (median) where every later door keypose is
+# 0.2-0.6 cm off (by_chain.py). So it does not yet read "left" / "right", as pick_and_lift's head did not read the
+# colour. This trains the
 # lead recipe (the lead's 100 demos, crops + proprio noise, the cpu preset) from scratch with the language layers to
 # 3000 and 6000 steps, each evaluated on the same 20 validation seeds and 10 plain validation demos as curve_head.sh.
 # Declared before it ran: put_cup_in_cabinet's head (and the denoisers trained under it) takes the language layers if
