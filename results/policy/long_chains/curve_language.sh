@@ -8,8 +8,8 @@
 # went down to the cup. At 6000 steps (2 / 20 validation seeds; the door opened in 7 of 20) it still mixes the doors up:
 # seed 500002 (left) grasped the right door's handle (0.0 cm) and slid it; 500001 (right) went to the left door's handle
 # (0.9 cm) and moved the hand the right door's way; open loop on the 10 validation demos its first keypose (the approach
-# to the named door's handle; the handles are 7 cm apart) is 5.0 cm off (median) where every later door keypose is
-# 0.2-0.6 cm off (by_chain.py). So it does not yet read "left" / "right", as pick_and_lift's head did not read the
+# to the named door's handle; the handles are 7 cm apart) is 5.0 cm off (median) where the handle, grasp and slide keyposes after it are
+# 0.2-0.3 cm off (by_chain.py). So it does not yet read "left" / "right", as pick_and_lift's head did not read the
 # colour. This trains the
 # lead recipe (the lead's 100 demos, crops + proprio noise, the cpu preset) from scratch with the language layers to
 # 3000 and 6000 steps, each evaluated on the same 20 validation seeds and 10 plain validation demos as curve_head.sh.
