@@ -5,7 +5,7 @@
 # to the wrong door's handle both times: asked for the left door (seed 500000) it grasped the right door's handle (0.3 cm
 # from it) and slid that door; asked for the right (500001) it went to the left door's handle (0.3 cm) and moved the
 # hand towards the right, pushing the right door's bar open, then turned the hand for the cup (the one roll) and never
-# went down to the cup. At 6000 steps (2 / 20 validation seeds; the door opened in 7 of 20) it still mixes the doors up:
+# went down to the cup. At 6000 steps (2 / 20 validation seeds; the named door opened in 8 of 20) it still mixes the doors up:
 # seed 500002 (left) grasped the right door's handle (0.0 cm) and slid it; 500001 (right) went to the left door's handle
 # (0.9 cm) and moved the hand the right door's way; open loop on the 10 validation demos its first keypose (the approach
 # to the named door's handle; the handles are 7 cm apart) is 5.0 cm off (median) where the handle, grasp and slide keyposes after it are
