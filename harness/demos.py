@@ -375,7 +375,7 @@ def record(task: str, episodes: int, out_dir: Path, seed_start: int | None = Non
             if found_source not in (None, source):
                 raise ValueError(f"{path} was recorded by another version of tasks/{task}.py (its scene or expert: "
                                  f"file hash {found_source}, now {source}), so it would mix two "
-                                 f"tasks' demos: record into another folder, or delete this folder's {task} files to "
+                                 f"versions' demos: record into another folder, or delete this folder's {task} files to "
                                  f"record them again")
             if found != wanted:
                 diff = [k for k in wanted if found[k] != wanted[k]]
