@@ -465,3 +465,28 @@ def test_a_job_that_starts_alone_gets_every_core_and_parallel_jobs_one_share_eac
     assert threads_for(ready=2, running=0, threads_alone=2) is None  # its neighbour starts beside it
     assert threads_for(ready=1, running=1, threads_alone=2) is None  # another job is running
     assert threads_for(ready=1, running=0, threads_alone=None) is None  # Ray: one CPU per task
+
+
+def _omp_threads(_):
+    import os
+
+    return os.environ.get("OMP_NUM_THREADS")
+
+
+def test_workers_spawned_by_eval_and_record_get_one_share_of_the_cores_each(monkeypatch):
+    # `harness eval --workers 2` once gave each worker a pool of every core (4 threads on 2 cores)
+    import multiprocessing as mp
+
+    from harness.threads import one_pool_per_worker
+
+    monkeypatch.delenv("OMP_NUM_THREADS", raising=False)
+    monkeypatch.setattr("os.cpu_count", lambda: 4)
+    with one_pool_per_worker(2), mp.get_context("spawn").Pool(2) as pool:
+        assert pool.map(_omp_threads, [0, 1]) == ["2", "2"]
+    assert "OMP_NUM_THREADS" not in __import__("os").environ  # the caller's environment is left as it was
+    monkeypatch.setattr("os.cpu_count", lambda: 2)
+    with one_pool_per_worker(3), mp.get_context("spawn").Pool(1) as pool:
+        assert pool.map(_omp_threads, [0]) == ["1"]  # at least one thread
+    monkeypatch.setenv("OMP_NUM_THREADS", "7")  # the user's setting wins
+    with one_pool_per_worker(2), mp.get_context("spawn").Pool(1) as pool:
+        assert pool.map(_omp_threads, [0]) == ["7"]
