@@ -9,20 +9,27 @@
 # steps, each evaluated on 20 validation seeds (closed loop) and the 10 plain validation demos (open loop).
 # Declared before it ran: scripts/learning_curve.py's rule (most validation successes; the head is frozen, so the
 # open-loop keypose tie-break is equal and ties go to the earliest). Test seeds are not touched. Resumable.
+# TASK=wipe_desk runs the same curve for wipe_desk's one-segment wipe (under the lead's 3000-step head); its
+# validation demos are recorded first if missing.
 set -euo pipefail
 cd "$(dirname "$0")/../../.."
 export PATH=$PWD/.venv/bin:$PATH VIRTUAL_ENV=$PWD/.venv
-TASK=put_cup_in_cabinet
+TASK=${TASK:-put_cup_in_cabinet}
 out=runs/$TASK/denoiser_curve
 lead=runs/benchmark/lead/checkpoints/$TASK
+valid=demos/${TASK}_valid10
 harness sweep benchmarks/lead.toml --tasks $TASK --methods chained_diffuser
-if [ ! -e $out/step_6000 ]; then  # start from the lead sweep's own 6000-step denoiser
+if [ ! -e $valid ]; then  # plain (unperturbed) demos on the first 10 validation seeds, for the open-loop errors
+    harness demos record --task "$TASK" --episodes 10 --seed-start 500000 --out $valid --workers 2
+fi
+done=$(python -c "import json; print(json.load(open('$lead/chained_diffuser/seed0/config.json'))['steps_done'])")
+if [ ! -e $out/step_6000 ] && [ "$done" = 6000 ]; then  # start from the lead sweep's own 6000-step denoiser
     mkdir -p $out
     cp -r $lead/chained_diffuser/seed0 $out/train
     cp -r $lead/chained_diffuser/seed0 $out/step_6000
 fi
 python scripts/learning_curve.py --task $TASK --method chained_diffuser --demos runs/benchmark/lead/demos/$TASK \
-    --steps 6000 ${STEPS:-12000 24000} --valid-demos demos/${TASK}_valid10 --out $out --workers 2 \
+    --steps 6000 ${STEPS:-12000 24000} --valid-demos $valid --out $out --workers 2 \
     --init-from $lead/act3d_planner/seed0 \
     --set training.denoiser_only=true --set diffuser.prediction_type=sample \
     --set 'training.keypose_noise=[0.02,20.0]' --set 'training.start_noise=[0.02,20.0]' --set diffuser.blend_ends=true \

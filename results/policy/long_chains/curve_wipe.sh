@@ -12,6 +12,10 @@
 #    linked in; the previous H's head copied in and resumed; at H = 3000 the lead's own two checkpoints).
 # 3. The rule: the H whose chained_diffuser solves the most validation seeds; on ties the earliest. Test seeds only in
 #    step 1. Resumable: every sweep keeps what finished; rerun the same command.
+# Amended before any of it ran (session of 2026-12-24): put_cup_in_cabinet's denoiser needed 24000 steps, not the
+# lead's 6000 (curve_denoiser.sh), so wipe_desk's denoiser budget is judged first, under the lead's 3000-step head:
+# `TASK=wipe_desk bash curve_denoiser.sh`; then this script with DENOISER_STEPS set to the steps that rule picks
+# (default 6000, the lead's), which every H's chained_diffuser gets (the spec's task_steps replace lead.toml's).
 set -euo pipefail
 cd "$(dirname "$0")/../../.."
 export PATH=$PWD/.venv/bin:$PATH VIRTUAL_ENV=$PWD/.venv
@@ -39,7 +43,7 @@ tasks = ["$TASK"]
 methods = ["chained_diffuser", "act3d_planner"]
 seed_start = 500000
 out = "$out"
-task_steps = { $TASK = { act3d_planner = $H } }
+task_steps = { $TASK = { act3d_planner = $H, chained_diffuser = ${DENOISER_STEPS:-6000} } }
 EOF
     harness sweep $out/spec.toml
     prev=$out
