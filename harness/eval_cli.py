@@ -8,7 +8,7 @@ import multiprocessing as mp
 import sys
 
 from harness.episodes import episode_keys, make_policy, pending_keys, run_keys, summarize
-from harness.threads import one_pool_per_worker
+from harness.workers import end_with_this_process, one_pool_per_worker
 
 
 def _shard(args):
@@ -47,7 +47,7 @@ def main(args) -> int:
             shards = [todo[i::args.workers] for i in range(args.workers)]
             jobs = [(args.task, args.method, args.checkpoint, inference, s, args.camera_perturb, args.results, args.record, None,
                      args.macro_budget, args.trace, args.trace_demos) for s in shards if s]
-            with one_pool_per_worker(len(jobs)), mp.get_context("spawn").Pool(len(jobs)) as pool:
+            with end_with_this_process(), one_pool_per_worker(len(jobs)), mp.get_context("spawn").Pool(len(jobs)) as pool:
                 for n in pool.imap_unordered(_shard, jobs):
                     bar.update(n)
     bar.close()

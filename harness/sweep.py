@@ -24,7 +24,7 @@ from pathlib import Path
 from harness.results import arm_label
 from harness.sweep_log import RUNS_LOG, MemoryUse, TimeLeft, available_mb
 from harness.sweep_plan import INFERENCE_FACTORS, Ablation, Job, Spec, load, plan, plan_ablation
-from harness.threads import USER_THREADS, threads_per_worker
+from harness.workers import USER_THREADS, end_with_this_process, threads_per_worker
 
 
 
@@ -304,11 +304,11 @@ def run(spec: Spec | Ablation, progress: bool = True, log=None, backend: str = "
         bar.set_postfix_str(f"running: {', '.join(running) or '-'}; "
                             + ("time left: estimating" if left is None else f"~{left / 60:.0f} min left"), refresh=True)
 
-    # one libtorch/OpenMP thread pool per worker (harness.threads): training ran several times
+    # one libtorch/OpenMP thread pool per worker (harness.workers): training ran several times
     # slower on 2 cores with one pool per core per worker
     os.environ.setdefault("OMP_NUM_THREADS", str(threads_per_worker(spec.workers)))
     jobs_runner = RayJobs(spec, address) if backend == "ray" else PoolJobs(spec.workers)
-    with jobs_runner:
+    with end_with_this_process(), jobs_runner:
         while len(state) < len(jobs):
             ready = []
             for j in jobs:

@@ -477,7 +477,7 @@ def test_workers_spawned_by_eval_and_record_get_one_share_of_the_cores_each(monk
     # `harness eval --workers 2` once gave each worker a pool of every core (4 threads on 2 cores)
     import multiprocessing as mp
 
-    from harness.threads import one_pool_per_worker
+    from harness.workers import one_pool_per_worker
 
     monkeypatch.delenv("OMP_NUM_THREADS", raising=False)
     monkeypatch.setattr("os.cpu_count", lambda: 4)
@@ -490,3 +490,39 @@ def test_workers_spawned_by_eval_and_record_get_one_share_of_the_cores_each(monk
     monkeypatch.setenv("OMP_NUM_THREADS", "7")  # the user's setting wins
     with one_pool_per_worker(2), mp.get_context("spawn").Pool(1) as pool:
         assert pool.map(_omp_threads, [0]) == ["7"]
+
+
+def test_killing_a_sweep_ends_the_jobs_it_is_running(tmp_path):
+    # a sweep killed with SIGTERM once left its training worker running for half an hour
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    script = tmp_path / "sweep_like.py"
+    script.write_text(
+        "import os, sys, time\n"
+        "from harness.sweep import PoolJobs\n"
+        "from harness.workers import end_with_this_process\n"
+        "if __name__ == '__main__':\n"
+        "    with end_with_this_process(), PoolJobs(1) as jobs:\n"
+        "        r = jobs.pool.apply_async(os.getpid)\n"
+        "        print(r.get(timeout=60), flush=True)\n"
+        "        jobs.pool.apply_async(time.sleep, (120,))\n"
+        "        time.sleep(120)\n")
+    p = subprocess.Popen([sys.executable, str(script)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                         cwd=os.getcwd(), env=dict(os.environ, PYTHONPATH=os.getcwd()))
+    worker = int(p.stdout.readline())
+    time.sleep(1.0)
+    p.send_signal(signal.SIGTERM)
+    err = p.communicate(timeout=60)[1]
+    assert p.returncode != 0 and "the same command resumes" in err
+    for _ in range(50):  # the pool's worker is gone (not orphaned)
+        try:
+            os.kill(worker, 0)
+        except ProcessLookupError:
+            break
+        time.sleep(0.1)
+    else:
+        raise AssertionError(f"worker {worker} still runs after its sweep was killed")

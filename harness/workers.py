@@ -1,0 +1,55 @@
+"""The worker processes a command spawns (the sweep's jobs, `harness eval --workers N`'s and
+`harness demos record --workers N`'s shards).
+
+One libtorch/OpenMP thread pool per worker process, not one per core per worker: pools
+oversubscribed on the same cores spin against each other. On 2 cores, `harness eval
+--workers 2` with two threads per worker sampled chained_diffuser's segments at 5-17 s per
+macro step against 0.33 s for one worker alone (the same checkpoint, put_cup_in_cabinet)."""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import signal
+import threading
+
+USER_THREADS = int(os.environ["OMP_NUM_THREADS"]) if os.environ.get("OMP_NUM_THREADS", "").isdigit() else None
+
+
+def threads_per_worker(workers: int) -> int:
+    """The cores' share of one of `workers` processes (at least one thread)."""
+    return max(1, (os.cpu_count() or 1) // max(1, workers))
+
+
+@contextlib.contextmanager
+def one_pool_per_worker(workers: int):
+    """Processes spawned inside get threads_per_worker(workers) threads through
+    OMP_NUM_THREADS (read when libtorch starts), unless the user set it."""
+    if "OMP_NUM_THREADS" in os.environ:
+        yield
+        return
+    os.environ["OMP_NUM_THREADS"] = str(threads_per_worker(workers))
+    try:
+        yield
+    finally:
+        os.environ.pop("OMP_NUM_THREADS", None)
+
+
+@contextlib.contextmanager
+def end_with_this_process():
+    """`kill PID` (SIGTERM) of the command ends the workers it spawned inside, as Ctrl-C does
+    (the pool's exit terminates them): by default they would run on, orphaned, and a resumed
+    sweep would train the same checkpoint folder beside them. What finished is kept."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def stop(signum, frame):
+        raise SystemExit(f"stopped by signal {signum}: the running workers were ended, what finished is kept; "
+                         "the same command resumes")
+
+    previous = signal.signal(signal.SIGTERM, stop)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
