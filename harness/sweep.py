@@ -27,7 +27,6 @@ from harness.sweep_plan import INFERENCE_FACTORS, Ablation, Job, Spec, load, pla
 from harness.workers import USER_THREADS, end_with_this_process, threads_per_worker
 
 
-
 def run_job(job: Job) -> dict:
     """Run one job in this process; returns what it did. Idempotent."""
     t0 = time.perf_counter()
