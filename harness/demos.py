@@ -392,12 +392,10 @@ def record(task: str, episodes: int, out_dir: Path, seed_start: int | None = Non
             outcomes.append(o)
             bar.update(1)
     else:
-        import multiprocessing as mp
+        from harness.workers import worker_pool
 
         shards = [todo[i::workers] for i in range(workers)]
-        from harness.workers import end_with_this_process, one_pool_per_worker
-
-        with end_with_this_process(), one_pool_per_worker(workers), mp.get_context("spawn").Pool(workers) as pool:
+        with worker_pool(workers) as pool:
             for shard in pool.imap_unordered(_shard_worker, [(task, s, str(out_dir), all_frames, resolution, detour, detour_sign, perturbation,
                                                                views)
                                                               for s in shards if s]):

@@ -4,11 +4,10 @@ episode appended to the results store at once; a rerun skips what is stored."""
 from __future__ import annotations
 
 import json
-import multiprocessing as mp
 import sys
 
 from harness.episodes import episode_keys, make_policy, pending_keys, run_keys, summarize
-from harness.workers import end_with_this_process, one_pool_per_worker
+from harness.workers import worker_pool
 
 
 def _shard(args):
@@ -47,7 +46,7 @@ def main(args) -> int:
             shards = [todo[i::args.workers] for i in range(args.workers)]
             jobs = [(args.task, args.method, args.checkpoint, inference, s, args.camera_perturb, args.results, args.record, None,
                      args.macro_budget, args.trace, args.trace_demos) for s in shards if s]
-            with end_with_this_process(), one_pool_per_worker(len(jobs)), mp.get_context("spawn").Pool(len(jobs)) as pool:
+            with worker_pool(len(jobs)) as pool:
                 for n in pool.imap_unordered(_shard, jobs):
                     bar.update(n)
     bar.close()

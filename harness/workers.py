@@ -53,3 +53,13 @@ def end_with_this_process():
         yield
     finally:
         signal.signal(signal.SIGTERM, previous)
+
+
+@contextlib.contextmanager
+def worker_pool(workers: int):
+    """A pool of `workers` spawned processes, one share of the cores each, that ends with this
+    process (`harness eval --workers N`, `harness demos record --workers N`)."""
+    import multiprocessing as mp
+
+    with end_with_this_process(), one_pool_per_worker(workers), mp.get_context("spawn").Pool(workers) as pool:
+        yield pool

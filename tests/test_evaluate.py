@@ -476,6 +476,7 @@ def _omp_threads(_):
 def test_workers_spawned_by_eval_and_record_get_one_share_of_the_cores_each(monkeypatch):
     # `harness eval --workers 2` once gave each worker a pool of every core (4 threads on 2 cores)
     import multiprocessing as mp
+    import os
 
     from harness.workers import one_pool_per_worker
 
@@ -483,7 +484,7 @@ def test_workers_spawned_by_eval_and_record_get_one_share_of_the_cores_each(monk
     monkeypatch.setattr("os.cpu_count", lambda: 4)
     with one_pool_per_worker(2), mp.get_context("spawn").Pool(2) as pool:
         assert pool.map(_omp_threads, [0, 1]) == ["2", "2"]
-    assert "OMP_NUM_THREADS" not in __import__("os").environ  # the caller's environment is left as it was
+    assert "OMP_NUM_THREADS" not in os.environ  # the caller's environment is left as it was
     monkeypatch.setattr("os.cpu_count", lambda: 2)
     with one_pool_per_worker(3), mp.get_context("spawn").Pool(1) as pool:
         assert pool.map(_omp_threads, [0]) == ["1"]  # at least one thread
@@ -499,30 +500,64 @@ def test_killing_a_sweep_ends_the_jobs_it_is_running(tmp_path):
     import subprocess
     import sys
     import time
+    from pathlib import Path
 
+    root = Path(__file__).resolve().parents[1]
+    pid_file = tmp_path / "job.pid"
     script = tmp_path / "sweep_like.py"
     script.write_text(
         "import os, sys, time\n"
         "from harness.sweep import PoolJobs\n"
         "from harness.workers import end_with_this_process\n"
+        "def job(path):  # a long job that tells which process runs it\n"
+        "    open(path + '.tmp', 'w').write(str(os.getpid()))\n"
+        "    os.rename(path + '.tmp', path)\n"
+        "    time.sleep(120)\n"
         "if __name__ == '__main__':\n"
         "    with end_with_this_process(), PoolJobs(1) as jobs:\n"
-        "        r = jobs.pool.apply_async(os.getpid)\n"
-        "        print(r.get(timeout=60), flush=True)\n"
-        "        jobs.pool.apply_async(time.sleep, (120,))\n"
+        "        jobs.pool.apply_async(job, (sys.argv[1],))\n"
         "        time.sleep(120)\n")
-    p = subprocess.Popen([sys.executable, str(script)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                         cwd=os.getcwd(), env=dict(os.environ, PYTHONPATH=os.getcwd()))
-    worker = int(p.stdout.readline())
-    time.sleep(1.0)
+    p = subprocess.Popen([sys.executable, str(script), str(pid_file)], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                         text=True, cwd=root, env=dict(os.environ, PYTHONPATH=str(root)))
+    for _ in range(600):
+        if pid_file.exists():
+            break
+        time.sleep(0.1)
+    else:
+        p.kill()
+        raise AssertionError(f"the job never started: {p.communicate()[1][-2000:]}")
+    worker = int(pid_file.read_text())
+    os.kill(worker, 0)  # the job's process runs
     p.send_signal(signal.SIGTERM)
-    err = p.communicate(timeout=60)[1]
+    try:
+        err = p.communicate(timeout=60)[1]
+    except subprocess.TimeoutExpired:  # an orphaned job process still holds the sweep's output pipes
+        os.kill(worker, signal.SIGKILL)
+        p.kill()
+        raise AssertionError(f"job process {worker} ran on after its sweep was killed") from None
     assert p.returncode != 0 and "the same command resumes" in err
-    for _ in range(50):  # the pool's worker is gone (not orphaned)
+    for _ in range(50):  # the job's process is gone (not orphaned)
         try:
             os.kill(worker, 0)
         except ProcessLookupError:
             break
         time.sleep(0.1)
     else:
-        raise AssertionError(f"worker {worker} still runs after its sweep was killed")
+        os.kill(worker, signal.SIGKILL)
+        raise AssertionError(f"job process {worker} still ran after its sweep was killed")
+
+
+def test_eval_with_two_workers_stores_every_episode_once(tmp_path):
+    # the shards run in harness.workers.worker_pool (one share of the cores each)
+    import json
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    store = tmp_path / "r.sqlite"
+    cmd = [sys.executable, "-m", "harness.cli", "eval", "--task", "reach_target", "--method", "expert", "--episodes", "2",
+           "--workers", "2", "--results", str(store), "--json"]
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=600, cwd=Path(__file__).resolve().parents[1])
+    assert r.returncode == 0, r.stderr[-2000:]
+    s = json.loads(r.stdout.strip().splitlines()[-1])
+    assert (s["episodes"], s["planned"], s["successes"]) == (2, 2, 2)

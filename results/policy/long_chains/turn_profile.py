@@ -20,6 +20,7 @@ def main() -> None:
 
     from harness.control import rotation_angle_deg
     from harness.evaluate import RustPolicy
+    from harness.policy_cli import MAX_TURN_PER_WAYPOINT_DEG
 
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("checkpoint")
@@ -44,12 +45,12 @@ def main() -> None:
             out = policy.policy.act(policy.inputs(s, s["proprio"], s["instruction_tokens"], s["instruction_mask"]))
             seg = np.asarray(out["segment"])
             n += 1
-            over += float(np.max(turns(seg))) > 14.3239
+            over += float(np.max(turns(seg))) > MAX_TURN_PER_WAYPOINT_DEG
             print(f"{s['episode'].split('/')[-1]} from step {s['start']}: largest turn between waypoints demo "
                   f"{np.max(turns(demo)):.1f} deg, sampled {np.max(turns(seg)):.1f} deg")
             print("  from the first waypoint, demo   ", np.round(from_first(demo)[::4]).astype(int).tolist())
             print("  from the first waypoint, sampled", np.round(from_first(seg)[::4]).astype(int).tolist())
-    print(f"{over} of {n} turning segments over the speed check's 14.3 deg between waypoints")
+    print(f"{over} of {n} turning segments over the speed check's {MAX_TURN_PER_WAYPOINT_DEG:.1f} deg between waypoints")
 
 
 if __name__ == "__main__":
