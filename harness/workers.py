@@ -63,3 +63,8 @@ def worker_pool(workers: int):
 
     with end_with_this_process(), one_pool_per_worker(workers), mp.get_context("spawn").Pool(workers) as pool:
         yield pool
+        # done: let the workers exit by themselves (the pool's exit would terminate them,
+        # leaving the semaphores they made, tqdm's lock among them, to the resource tracker's
+        # "leaked semaphore" warning); an error or signal still terminates them on the way out
+        pool.close()
+        pool.join()

@@ -561,3 +561,17 @@ def test_eval_with_two_workers_stores_every_episode_once(tmp_path):
     assert r.returncode == 0, r.stderr[-2000:]
     s = json.loads(r.stdout.strip().splitlines()[-1])
     assert (s["episodes"], s["planned"], s["successes"]) == (2, 2, 2)
+
+
+def test_demos_record_with_two_workers_lets_them_exit(tmp_path):
+    # the pool once terminated its finished workers: "There appear to be 2 leaked semaphore objects" at every exit
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    cmd = [sys.executable, "-m", "harness.cli", "demos", "record", "--task", "reach_target", "--episodes", "2",
+           "--workers", "2", "--out", str(tmp_path / "demos")]
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=600, cwd=Path(__file__).resolve().parents[1])
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert len(list((tmp_path / "demos").glob("*.mcap"))) == 2
+    assert "leaked semaphore" not in r.stderr, r.stderr[-2000:]
