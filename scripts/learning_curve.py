@@ -52,6 +52,20 @@ def parse_split(text: str) -> tuple[str, int, int]:
         raise argparse.ArgumentTypeError(f"--split {text!r}: expected NAME:SEED_START:EPISODES, e.g. valid:500000:10")
 
 
+def recipe_overrides(spec_path: str | None, task: str, method: str) -> list[str]:
+    """The spec's config overrides for `method`'s training on `task` (train_overrides,
+    method_overrides, task_overrides: what its sweep trains with), as --set items."""
+    if spec_path is None:
+        return []
+    from harness.sweep_plan import Spec
+
+    try:
+        spec = Spec.load(spec_path)
+    except (OSError, ValueError) as e:
+        raise SystemExit(f"--recipe {spec_path}: {e}")
+    return [f"{key}={json.dumps(value)}" for key, value in spec.overrides_for(task, method).items()]
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--task", required=True)
@@ -63,10 +77,14 @@ def main(argv=None) -> int:
     p.add_argument("--split", type=parse_split, action="append", required=True, help="NAME:SEED_START:EPISODES")
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--init-from", default=None, help="keypose checkpoint the training starts from (harness train --init-from)")
+    p.add_argument("--recipe", default=None, metavar="SPEC",
+                   help="a sweep spec (e.g. benchmarks/lead.toml) whose config overrides for this task and method "
+                        "the training takes, as the spec's sweep does (before any --set)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="config override (harness train --set)")
     p.add_argument("--valid-demos", nargs="+", default=None,
                    help="demos on validation seeds: open-loop keypose errors per checkpoint, the rule's tie-break")
     args = p.parse_args(argv)
+    overrides = recipe_overrides(args.recipe, args.task, args.method) + args.set
     steps = sorted(set(args.steps))
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -81,7 +99,7 @@ def main(argv=None) -> int:
                    "--steps", str(n), "--demos", *args.demos]
             if args.init_from:
                 cmd += ["--init-from", args.init_from]
-            for s in args.set:
+            for s in overrides:
                 cmd += ["--set", s]
             run_json(cmd, log)
             train_s[n] = time.perf_counter() - t

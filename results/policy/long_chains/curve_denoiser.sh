@@ -30,7 +30,5 @@ if [ ! -e $out/step_6000 ] && [ "$done" = 6000 ]; then  # start from the lead sw
 fi
 python scripts/learning_curve.py --task $TASK --method chained_diffuser --demos runs/benchmark/lead/demos/$TASK \
     --steps 6000 ${STEPS:-12000 24000} --valid-demos $valid --out $out --workers 2 \
-    --init-from $lead/act3d_planner/seed0 \
-    --set training.denoiser_only=true --set diffuser.prediction_type=sample \
-    --set 'training.keypose_noise=[0.02,20.0]' --set 'training.start_noise=[0.02,20.0]' --set diffuser.blend_ends=true \
+    --init-from $lead/act3d_planner/seed0 --recipe benchmarks/lead.toml \
     --split valid:500000:20

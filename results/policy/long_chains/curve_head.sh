@@ -26,7 +26,5 @@ if [ ! -e $out/step_3000 ]; then  # start from the lead sweep's 3000-step head
     cp -r $lead $out/step_3000
 fi
 python scripts/learning_curve.py --task "$TASK" --method act3d_planner --demos runs/benchmark/lead/demos/$TASK \
-    --steps 3000 $STEPS --valid-demos $valid --out $out --workers 1 \
-    --set 'training.augment.crop_scale=[0.85,1.15]' \
-    --set training.augment.proprio_position_std=0.01 --set training.augment.proprio_rotation_std_deg=3 \
+    --steps 3000 $STEPS --valid-demos $valid --out $out --workers 1 --recipe benchmarks/lead.toml \
     --split valid:500000:20
