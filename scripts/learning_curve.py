@@ -12,7 +12,9 @@ from?"), `valid` (registry.VALID_SEED_START: the checkpoint rule reads only thes
 recorded on validation seeds, e.g. with keyframe views) each checkpoint's open-loop keypose
 errors on them are added to its rows (`harness eval-keyposes`). The checkpoint rule: the
 step count with the most validation successes; on ties, the lowest open-loop position error
-median on the validation demos (when given); then the earliest (`best` in the CSV).
+median of the keyposes on the validation demos (when given), then the lowest mean distance of
+the segments to their demo's (methods with a denoiser: under a frozen head the keypose errors
+are equal at every step); then the earliest (`best` in the CSV).
 
     python scripts/learning_curve.py --task open_fridge --method act3d_planner \\
         --demos demos/open_fridge_p20 --steps 1000 2000 3000 --out runs/curves/p20 \\
@@ -50,6 +52,17 @@ def parse_split(text: str) -> tuple[str, int, int]:
         return name, int(start), int(n)
     except ValueError:
         raise argparse.ArgumentTypeError(f"--split {text!r}: expected NAME:SEED_START:EPISODES, e.g. valid:500000:10")
+
+
+def checkpoint_rule(valid_rows: list[dict]) -> int | None:
+    """The step count with the most validation successes; on ties the lowest open-loop keypose
+    position error median on the validation demos, then (a denoiser trained under a frozen head
+    has the same keypose errors at every step) the lowest mean distance of its segments to their
+    own demo's, then the earliest. None without validation rows."""
+    if not valid_rows:
+        return None
+    return max(valid_rows, key=lambda r: (r["successes"], -r.get("valid_pos_cm_median", 0.0),
+                                          -r.get("valid_segment_to_own_demo_cm_mean", 0.0), -r["steps"]))["steps"]
 
 
 def recipe_overrides(spec_path: str | None, task: str, method: str) -> list[str]:
@@ -131,7 +144,7 @@ def main(argv=None) -> int:
                          "train_seconds_this_call": round(train_s.get(n, 0.0), 1), **open_loop})
             print(f"{args.method} {n} steps, {name}: {s['successes']}/{s['episodes']} {s['failures']}", flush=True)
     valid = [r for r in rows if r["split"] == "valid"]
-    best = max(valid, key=lambda r: (r["successes"], -r.get("valid_pos_cm_median", 0.0), -r["steps"]))["steps"] if valid else None
+    best = checkpoint_rule(valid)
     for r in rows:
         r["best"] = int(r["steps"] == best)
     with open(out / "curve.csv", "w", newline="") as f:
@@ -139,7 +152,8 @@ def main(argv=None) -> int:
         w.writeheader()
         w.writerows(rows)
     plot(rows, out / "curve.png", f"{args.task} {args.method} ({', '.join(args.demos)})")
-    print(f"checkpoint rule (most validation successes, then the lowest open-loop validation error, then the earliest): "
+    print(f"checkpoint rule (most validation successes, then the lowest open-loop validation error of the keyposes, then "
+          f"of the segments, then the earliest): "
           f"{best} steps; {out / 'curve.csv'}")
     return 0
 

@@ -43,3 +43,19 @@ def test_no_recipe_adds_nothing_and_a_missing_spec_is_a_clear_error(tmp_path):
     assert learning_curve.recipe_overrides(None, "push_button", "act3d_planner") == []
     with pytest.raises(SystemExit, match="--recipe .*nope.toml"):
         learning_curve.recipe_overrides(str(tmp_path / "nope.toml"), "push_button", "act3d_planner")
+
+
+def test_the_checkpoint_rule_breaks_ties_on_keyposes_then_segments_then_the_earliest():
+    rule = learning_curve.checkpoint_rule
+    assert rule([]) is None
+    rows = [{"steps": 1000, "successes": 3}, {"steps": 2000, "successes": 5}, {"steps": 3000, "successes": 5}]
+    assert rule(rows) == 2000  # most successes, then the earliest
+    rows[2]["valid_pos_cm_median"], rows[1]["valid_pos_cm_median"] = 1.0, 2.0
+    assert rule(rows) == 3000  # the lower keypose error
+    # a denoiser under a frozen head: equal keypose errors, so its segments decide
+    frozen = [{"steps": n, "successes": 0, "valid_pos_cm_median": 1.022, "valid_segment_to_own_demo_cm_mean": d}
+              for n, d in ((6000, 5.6), (12000, 5.2), (24000, 4.1))]
+    assert rule(frozen) == 24000
+    frozen[2]["successes"] = 0
+    frozen[0]["successes"] = 1
+    assert rule(frozen) == 6000  # successes first

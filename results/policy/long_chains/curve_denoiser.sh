@@ -11,6 +11,10 @@
 # open-loop keypose tie-break is equal and ties go to the earliest). Test seeds are not touched. Resumable.
 # TASK=wipe_desk runs the same curve for wipe_desk's one-segment wipe (under the lead's 3000-step head); its
 # validation demos are recorded first if missing.
+# Amended after wipe_desk's curve tied at 0 / 20 at every step count (validation seeds only; before anything used it):
+# the rule's keypose tie-break is the same at every step under a frozen head, so scripts/learning_curve.py now breaks
+# such ties on the segments' open-loop distance to their demo's, then the earliest. put_cup_in_cabinet's pick (11 / 20
+# at 24000, the most) is unchanged; wipe_desk's becomes 24000 (segments 5.6, 5.2, 4.1 cm from their demo's).
 set -euo pipefail
 cd "$(dirname "$0")/../../.."
 export PATH=$PWD/.venv/bin:$PATH VIRTUAL_ENV=$PWD/.venv

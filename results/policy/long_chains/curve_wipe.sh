@@ -16,6 +16,12 @@
 # lead's 6000 (curve_denoiser.sh), so wipe_desk's denoiser budget is judged first, under the lead's 3000-step head:
 # `TASK=wipe_desk bash curve_denoiser.sh`; then this script with DENOISER_STEPS set to the steps that rule picks
 # (default 6000, the lead's), which every H's chained_diffuser gets (the spec's task_steps replace lead.toml's).
+# Amended before the heads past 3000 ran (same session): wipe_desk's denoiser curve tied at 0 / 20 validation seeds at
+# 6000, 12000 and 24000 steps, and its rule's tie-break (the keyposes' open-loop error) is the same at every step under
+# a frozen head, so it fell to the earliest. scripts/learning_curve.py's rule now breaks such ties on the segments'
+# open-loop distance to their demo's (5.6, 5.2, 4.1 cm): 24000, which also wiped the most (38-47 of 50 spots in the 4
+# validation episodes whose head reached the wipe, against 21-34 in 2 at 6000). Run with DENOISER_STEPS=24000; at
+# H = 3000 the curve's own 24000-step denoiser (the same training) is taken when it is there.
 set -euo pipefail
 cd "$(dirname "$0")/../../.."
 export PATH=$PWD/.venv/bin:$PATH VIRTUAL_ENV=$PWD/.venv
@@ -31,6 +37,8 @@ for H in 3000 6000 12000; do
     if [ ! -e $head ]; then
         if [ $H = 3000 ]; then  # the lead's head and its chained_diffuser: the same trainings, found complete
             cp -r $lead/checkpoints/$TASK/act3d_planner $lead/checkpoints/$TASK/chained_diffuser $out/checkpoints/$TASK/
+            curve=runs/$TASK/denoiser_curve/step_${DENOISER_STEPS:-6000}  # curve_denoiser.sh's, trained on from the lead's
+            if [ -e $curve/config.json ]; then rm -rf $out/checkpoints/$TASK/chained_diffuser/seed0; cp -r $curve $out/checkpoints/$TASK/chained_diffuser/seed0; fi
         else  # the previous H's head, trained on from where it stopped
             cp -r $prev/checkpoints/$TASK/act3d_planner $out/checkpoints/$TASK/
         fi
