@@ -35,6 +35,7 @@ class WipeDesk(RigTask):
     N_SPOTS = 50
     SPOT_HALF = 0.0025  # m, 5 x 5 mm
     AREA_HALF = 0.15  # m, the 30 x 30 cm dirt area
+    AREA_CENTER_X = (0.03, 0.07)  # m, where the area's centre is drawn along x (was 0.02-0.12: see _initialize_episode)
     GRASP_DEPTH = 0.012  # m, TCP below the sponge top when grasping
     HIDDEN_Z = -0.5  # where a wiped spot goes
 
@@ -52,8 +53,12 @@ class WipeDesk(RigTask):
     def _initialize_episode(self, env_idx: torch.Tensor, options: dict):
         super()._initialize_episode(env_idx, options)
         rng = self.rng
-        # the dirt area and the sponge beside it (left or right, drawn per episode)
-        self.area_center = np.array([rng.uniform(0.02, 0.12), rng.uniform(-0.08, 0.08), 0.0])
+        # the dirt area and the sponge beside it (left or right, drawn per episode). The area's
+        # centre stays within AREA_CENTER_X: with it farther, the lanes' far ends (2 cm above the
+        # table) are at the edge of the arm's reach and the arm stalls there (an expert demo's wipe
+        # then cut into pieces by stop keyframes: all 24 of 98 demos with the centre past 0.095 m);
+        # nearer, it stalls at the first lane's start
+        self.area_center = np.array([rng.uniform(*self.AREA_CENTER_X), rng.uniform(-0.08, 0.08), 0.0])
         side = 1.0 if rng.uniform() < 0.5 else -1.0
         sponge_xy = self.area_center[:2] + [rng.uniform(-0.08, 0.08), side * rng.uniform(0.23, 0.27)]
         self.sponge_yaw = rng.uniform(-np.pi / 6, np.pi / 6)

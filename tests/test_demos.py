@@ -285,3 +285,17 @@ def test_keyframe_views_refuse_bad_settings(settings):
 
     with pytest.raises(ValueError, match="keyframe views"):
         KeyframeViews(**{"count": 2, **settings})
+
+
+@pytest.mark.parametrize("center_x", [0.03, 0.07])
+def test_wipe_desk_expert_wipes_in_one_segment_across_the_area_range(envs, monkeypatch, center_x):
+    """wipe_desk's six lanes are one segment (no stop keyframe between the first lane's start
+    and the last lane's end) wherever the area's centre is drawn: with it farther than the
+    range, the lanes' far ends were out of the arm's reach and the arm stalled there."""
+    from tasks.wipe_desk import WipeDesk
+
+    monkeypatch.setattr(WipeDesk, "AREA_CENTER_X", (center_x, center_x))
+    result, _, _, keyframes = _expert_path(envs("wipe_desk"), 0, 0.0, 1)
+    assert result.success_once, result.detail
+    # above the sponge, at it, grip, lift, above the first lane, on it, the wipe's end, lift, the last frame
+    assert len(keyframes) == 9, keyframes

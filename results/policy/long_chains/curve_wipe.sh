@@ -22,6 +22,11 @@
 # open-loop distance to their demo's (5.6, 5.2, 4.1 cm): 24000, which also wiped the most (38-47 of 50 spots in the 4
 # validation episodes whose head reached the wipe, against 21-34 in 2 at 6000). Run with DENOISER_STEPS=24000; at
 # H = 3000 the curve's own 24000-step denoiser (the same training) is taken when it is there.
+# Then (same session, H = 3000's validation rows in, nothing past it): wipe_desk's layout changed (the dirt area's
+# centre drawn 0.03-0.07 m out, not 0.02-0.12: the far lanes were past the arm's reach, tasks/wipe_desk.py), so the
+# lead's wipe_desk demos and cells were remade and this curve starts again on them; lead.toml gives the denoiser
+# 24000 steps, so at H = 3000 the lead's own cells are the curve's. The first layout's rows: runs/wipe_desk/
+# superseded_area_x_0.02-0.12 (H = 3000: chained_diffuser 0 / 20, act3d_planner 0 / 20).
 set -euo pipefail
 cd "$(dirname "$0")/../../.."
 export PATH=$PWD/.venv/bin:$PATH VIRTUAL_ENV=$PWD/.venv
