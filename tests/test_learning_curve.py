@@ -1,5 +1,6 @@
-"""scripts/learning_curve.py --recipe: a curve trains with the config overrides a sweep spec's
-sweep gives the same task and method, so the two cannot drift apart."""
+"""scripts/learning_curve.py: `--recipe` trains a curve with the config overrides a sweep spec's
+sweep gives the same task and method, so the two cannot drift apart; the checkpoint rule and
+its tie-breaks."""
 
 import importlib.util
 import json
