@@ -21,7 +21,7 @@
 # a frozen head, so it fell to the earliest. scripts/learning_curve.py's rule now breaks such ties on the segments'
 # open-loop distance to their demo's (5.6, 5.2, 4.1 cm): 24000, which also wiped the most (38-47 of 50 spots in the 4
 # validation episodes whose head reached the wipe, against 21-34 in 2 at 6000). Run with DENOISER_STEPS=24000; at
-# H = 3000 the curve's own 24000-step denoiser (the same training) is taken when it is there.
+# H = 3000 the curve's own 24000-step denoiser (the same training) was to be taken when it was there.
 # Then (same session, H = 3000's validation rows in, nothing past it): wipe_desk's layout changed (the dirt area's
 # centre drawn 0.03-0.07 m out, not 0.02-0.12: the far lanes were past the arm's reach, tasks/wipe_desk.py), so the
 # lead's wipe_desk demos and cells were remade and this curve starts again on them; lead.toml gives the denoiser
@@ -42,8 +42,6 @@ for H in 3000 6000 12000; do
     if [ ! -e $head ]; then
         if [ $H = 3000 ]; then  # the lead's head and its chained_diffuser: the same trainings, found complete
             cp -r $lead/checkpoints/$TASK/act3d_planner $lead/checkpoints/$TASK/chained_diffuser $out/checkpoints/$TASK/
-            curve=runs/$TASK/denoiser_curve/step_${DENOISER_STEPS:-6000}  # curve_denoiser.sh's, trained on from the lead's
-            if [ -e $curve/config.json ]; then rm -rf $out/checkpoints/$TASK/chained_diffuser/seed0; cp -r $curve $out/checkpoints/$TASK/chained_diffuser/seed0; fi
         else  # the previous H's head, trained on from where it stopped
             cp -r $prev/checkpoints/$TASK/act3d_planner $out/checkpoints/$TASK/
         fi
