@@ -141,8 +141,11 @@ def run_keys(task: str, policy, checkpoint: str | None, keys: list[EpisodeKey], 
              results_path: str, record: str | None, progress=None, macro_budget: int | None = None,
              trace: str | None = None, trace_demos: list[str] | None = None) -> None:
     """Run these episodes of a policy (from make_policy) and append each row as it ends;
-    with `trace`, also write each episode's per-macro-step trace (harness.trace)."""
+    with `trace`, also write each episode's per-macro-step trace (harness.trace). The policy
+    runs on one libtorch thread (harness.workers.policy_threads: a rollout is reproducible at
+    one thread count only)."""
     from harness.provenance import git_commit, machine
+    from harness.workers import policy_threads
     from tasks import registry
 
     tracer = None
@@ -159,42 +162,43 @@ def run_keys(task: str, policy, checkpoint: str | None, keys: list[EpisodeKey], 
     commit, host = git_commit(), machine()
     env = None
     encoder = getattr(inner, "encoder", None)  # a RustPolicy's text encoder; loaded on demand otherwise
-    try:
-        for key in keys:
-            if env is None or camera_perturb:
-                if env is not None:
-                    env.close()
-                env, _ = registry.make_env(task, obs_mode="rgb+depth+segmentation", resolution=resolution,
-                                           camera_perturb_seed=key.seed if camera_perturb else None)
-            res = Executor(env, policy, macro_budget=macro_budget, record_every=RECORD_EVERY if record else 0).run(key)
-            if record:
-                if encoder is None:
-                    from harness.text import TextEncoder
+    with policy_threads():
+        try:
+            for key in keys:
+                if env is None or camera_perturb:
+                    if env is not None:
+                        env.close()
+                    env, _ = registry.make_env(task, obs_mode="rgb+depth+segmentation", resolution=resolution,
+                                               camera_perturb_seed=key.seed if camera_perturb else None)
+                res = Executor(env, policy, macro_budget=macro_budget, record_every=RECORD_EVERY if record else 0).run(key)
+                if record:
+                    if encoder is None:
+                        from harness.text import TextEncoder
 
-                    encoder = TextEncoder()
-                write_recording(Path(record), key, method, res, float(env.unwrapped.control_freq), env.unwrapped.instruction,
-                                encoder, policy.checkpoint_hash)
-            if tracer is not None:
-                path = tracer.write(Path(trace), res)
-                print(f"trace {path}:\n" + describe([json.loads(line) for line in path.read_text().splitlines()]), file=sys.stderr)
-            row = {
-                "task": task, "method": method, "checkpoint_hash": policy.checkpoint_hash,
-                "camera": "perturbed" if camera_perturb else "default",
-                "variation": key.variation, "episode_index": key.episode_index, "seed": key.seed,
-                "checkpoint": checkpoint, "preset": meta.get("config", {}).get("preset"),
-                "train_seed": meta.get("config", {}).get("training", {}).get("seed"),
-                "success_once": res.success_once, "success_at_end": res.success_at_end,
-                "failure_reason": res.failure_reason, "failure_detail": res.failure_detail[:2000],
-                "macro_steps": res.macro_steps, "control_steps": res.control_steps,
-                "policy_s": round(res.policy_s, 4), "physics_s": round(res.physics_s, 4), "render_s": round(res.render_s, 4),
-                "planner_s": round(res.planner_s, 4), "wall_s": round(res.wall_s, 4), "peak_arm_speed": round(res.peak_arm_speed, 4), "commit_id": commit, "machine": host,
-            }
-            store.append(results_path, row)
-            if progress is not None:
-                progress(row)
-    finally:
-        if env is not None:
-            env.close()
+                        encoder = TextEncoder()
+                    write_recording(Path(record), key, method, res, float(env.unwrapped.control_freq), env.unwrapped.instruction,
+                                    encoder, policy.checkpoint_hash)
+                if tracer is not None:
+                    path = tracer.write(Path(trace), res)
+                    print(f"trace {path}:\n" + describe([json.loads(line) for line in path.read_text().splitlines()]), file=sys.stderr)
+                row = {
+                    "task": task, "method": method, "checkpoint_hash": policy.checkpoint_hash,
+                    "camera": "perturbed" if camera_perturb else "default",
+                    "variation": key.variation, "episode_index": key.episode_index, "seed": key.seed,
+                    "checkpoint": checkpoint, "preset": meta.get("config", {}).get("preset"),
+                    "train_seed": meta.get("config", {}).get("training", {}).get("seed"),
+                    "success_once": res.success_once, "success_at_end": res.success_at_end,
+                    "failure_reason": res.failure_reason, "failure_detail": res.failure_detail[:2000],
+                    "macro_steps": res.macro_steps, "control_steps": res.control_steps,
+                    "policy_s": round(res.policy_s, 4), "physics_s": round(res.physics_s, 4), "render_s": round(res.render_s, 4),
+                    "planner_s": round(res.planner_s, 4), "wall_s": round(res.wall_s, 4), "peak_arm_speed": round(res.peak_arm_speed, 4), "commit_id": commit, "machine": host,
+                }
+                store.append(results_path, row)
+                if progress is not None:
+                    progress(row)
+        finally:
+            if env is not None:
+                env.close()
 
 
 def summarize(results_path: str, task: str, method: str, checkpoint_hash: str, camera: str, keys: list[EpisodeKey]) -> dict:

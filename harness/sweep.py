@@ -336,7 +336,9 @@ def run(spec: Spec | Ablation, progress: bool = True, log=None, backend: str = "
                 if running and not may_start(memory.estimate(j), free, ramping, held_back):
                     held_back = True  # it waits for a running job to end; a smaller one of known size may go first
                     continue
-                running[j.name] = jobs_runner.submit(j, threads=threads_for(len(ready), len(running), jobs_runner.threads_alone))
+                # an evaluation runs its policy on one thread whatever it is given (harness.workers.policy_threads)
+                threads = None if j.kind == "eval" else threads_for(len(ready), len(running), jobs_runner.threads_alone)
+                running[j.name] = jobs_runner.submit(j, threads=threads)
                 clock.started(j.name)
             for name, ok, info in jobs_runner.finished(running):
                 del running[name]

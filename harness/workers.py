@@ -16,6 +16,9 @@ import threading
 USER_THREADS = int(os.environ["OMP_NUM_THREADS"]) if os.environ.get("OMP_NUM_THREADS", "").isdigit() else None
 
 
+POLICY_THREADS = 1  # libtorch threads a learned policy runs on in evaluation (harness.episodes.run_keys)
+
+
 def threads_per_worker(workers: int) -> int:
     """The cores' share of one of `workers` processes (at least one thread)."""
     return max(1, (os.cpu_count() or 1) // max(1, workers))
@@ -33,6 +36,25 @@ def one_pool_per_worker(workers: int):
         yield
     finally:
         os.environ.pop("OMP_NUM_THREADS", None)
+
+
+@contextlib.contextmanager
+def policy_threads():
+    """Inside, libtorch runs on POLICY_THREADS threads, whatever the process was given; the
+    count it had comes back after. A closed-loop rollout's floats depend on the thread count:
+    the same checkpoint on the same episode at 2 threads and at 1 drifted apart from the 4th
+    macro step and ended millimetres apart (put_cup_in_cabinet, act3d_regression), while two
+    runs at one thread were bit-identical. With one count an episode's row is the same in a
+    sweep (which gives a job that starts alone every core), in `harness eval` and in a rerun
+    with --trace. Episodes run in parallel across workers instead."""
+    import torch
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(POLICY_THREADS)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
 
 
 @contextlib.contextmanager

@@ -467,6 +467,27 @@ def test_a_job_that_starts_alone_gets_every_core_and_parallel_jobs_one_share_eac
     assert threads_for(ready=1, running=0, threads_alone=None) is None  # Ray: one CPU per task
 
 
+def test_episodes_run_the_policy_on_one_thread_whatever_the_process_was_given(tmp_path):
+    """A rollout's floats depend on libtorch's thread count, so evaluation fixes it (one): a
+    sweep gives a job that starts alone every core, `harness eval` libtorch's default."""
+    import torch
+
+    from harness import episodes
+
+    policy = episodes.make_policy("expert", None)
+    seen, act = [], policy.act
+    policy.act = lambda obs: (seen.append(torch.get_num_threads()), act(obs))[1]
+    before = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        episodes.run_keys("close_door", policy, None, episodes.episode_keys("close_door", 1, 0), False,
+                          str(tmp_path / "r.sqlite"), None, macro_budget=1)
+        assert seen and set(seen) == {1}
+        assert torch.get_num_threads() == 2  # the process's own count, back after the episodes
+    finally:
+        torch.set_num_threads(before)
+
+
 def _omp_threads(_):
     import os
 
