@@ -125,6 +125,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--episodes", type=int, default=10)
     p.add_argument("--camera-perturb", action="store_true", help="shoulder cameras turned 20-30 deg (paper Table 4)")
     p.add_argument("--seed-start", type=int, default=None, help="first seed (default: the test range)")
+    p.add_argument("--only-seeds", type=int, nargs="+", default=None, metavar="SEED",
+                   help="run only these seeds of the range, each with the variation the range gives it: a sweep's "
+                        "episode as it ran (e.g. to --trace it)")
     p.add_argument("--results", default="runs/results.sqlite", help="results store (SQLite, one row per episode)")
     p.add_argument("--record", default=None, metavar="DIR", help="write each rollout as MCAP + a GIF of the left shoulder camera")
     p.add_argument("--trace", default=None, metavar="DIR",

@@ -24,6 +24,15 @@ def main(args) -> int:
     if args.task not in registry.TASKS:
         print(f"error: unknown task {args.task!r}; the suite has {', '.join(sorted(registry.TASKS))}", file=sys.stderr)
         return 2
+    keys = episode_keys(args.task, args.episodes, args.seed_start)
+    if args.only_seeds:
+        outside = sorted(set(args.only_seeds) - {k.seed for k in keys})
+        if outside:
+            seeds = f"{keys[0].seed}-{keys[-1].seed}" if keys else "(none)"
+            print(f"error: --only-seeds {' '.join(map(str, outside))}: not in the range's seeds {seeds} (--seed-start, "
+                  f"--episodes); give the range the episodes ran in", file=sys.stderr)
+            return 2
+        keys = [k for k in keys if k.seed in set(args.only_seeds)]
     try:
         inference = {"blend_ends": args.blend_ends, "sampling_steps": args.sampling_steps,
                      "policy_address": args.policy_address, "policy_timeout": args.policy_timeout}
@@ -34,7 +43,6 @@ def main(args) -> int:
     ckpt_hash = policy.checkpoint_hash
     label = policy.method  # the method, or "METHOD diffuser.blend_ends=true" (an inference setting)
     camera = "perturbed" if args.camera_perturb else "default"
-    keys = episode_keys(args.task, args.episodes, args.seed_start)
     todo = pending_keys(args.results, args.task, label, ckpt_hash, camera, keys)
     bar = tqdm(total=len(keys), initial=len(keys) - len(todo), desc=f"eval {args.task} {label} ({camera})",
                unit="episode", disable=args.json, file=sys.stderr)

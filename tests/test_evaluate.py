@@ -61,6 +61,22 @@ def test_expert_policy_solves_through_the_executor_and_reruns_count_nothing_twic
     assert r.returncode == 2 and "needs --checkpoint" in r.stderr
 
 
+def test_only_seeds_reruns_a_ranges_episode_with_the_variation_the_range_gave_it(tmp_path):
+    """put_cup_in_cabinet has two variations, alternating along a range: seed 1 of the range
+    from 0 is variation 1, as in the sweep that ran it; alone (--seed-start 1) it would be 0."""
+    db = tmp_path / "r.sqlite"
+    r = run("eval", "--task", "put_cup_in_cabinet", "--method", "expert", "--episodes", "2", "--seed-start", "0",
+            "--only-seeds", "1", "--macro-budget", "1", "--results", str(db), "--json")
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert json.loads(r.stdout)["episodes"] == 1
+    (row,) = store.rows(db)
+    assert (row["seed"], row["variation"], row["episode_index"]) == (1, 1, 1)
+    r = run("eval", "--task", "put_cup_in_cabinet", "--method", "expert", "--episodes", "2", "--seed-start", "0",
+            "--only-seeds", "1", "5", "--results", str(db))
+    assert r.returncode == 2 and "--only-seeds 5: not in the range's seeds 0-1" in r.stderr
+    assert len(store.rows(db)) == 1  # nothing ran
+
+
 def test_expert_keyposes_reach_the_task_through_the_planner_path(env):
     """The ceiling of act3d_planner's execution: the expert's keyposes alone (no segments),
     reached by the planner and straight lines while holding, still solve the task, under
