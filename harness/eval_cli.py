@@ -26,13 +26,14 @@ def main(args) -> int:
         return 2
     keys = episode_keys(args.task, args.episodes, args.seed_start)
     if args.only_seeds:
-        outside = sorted(set(args.only_seeds) - {k.seed for k in keys})
+        wanted = set(args.only_seeds)
+        outside = sorted(wanted - {k.seed for k in keys})
         if outside:
             seeds = f"{keys[0].seed}-{keys[-1].seed}" if keys else "(none)"
             print(f"error: --only-seeds {' '.join(map(str, outside))}: not in the range's seeds {seeds} (--seed-start, "
                   f"--episodes); give the range the episodes ran in", file=sys.stderr)
             return 2
-        keys = [k for k in keys if k.seed in set(args.only_seeds)]
+        keys = [k for k in keys if k.seed in wanted]
     try:
         inference = {"blend_ends": args.blend_ends, "sampling_steps": args.sampling_steps,
                      "policy_address": args.policy_address, "policy_timeout": args.policy_timeout}

@@ -44,9 +44,10 @@ def policy_threads():
     count it had comes back after. A closed-loop rollout's floats depend on the thread count:
     the same checkpoint on the same episode at 2 threads and at 1 drifted apart from the 4th
     macro step and ended millimetres apart (put_cup_in_cabinet, act3d_regression), while two
-    runs at one thread were bit-identical. With one count an episode's row is the same in a
-    sweep (which gives a job that starts alone every core), in `harness eval` and in a rerun
-    with --trace. Episodes run in parallel across workers instead."""
+    runs at one thread were bit-identical. With one count an episode rolls out the same (its
+    outcome, steps and keyposes; not its timings) in a sweep (which gives a training job that
+    starts alone every core), in `harness eval` and in a rerun with --trace. Episodes run in
+    parallel across workers instead."""
     import torch
 
     before = torch.get_num_threads()
