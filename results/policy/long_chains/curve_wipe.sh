@@ -62,3 +62,17 @@ done
 for H in 3000 6000 12000; do
     echo "head $H steps: $(sqlite3 runs/$TASK/valid_h$H/results.sqlite "select group_concat(method || ' ' || k || ' / ' || n, ', ') from (select method, sum(success_once) k, count(*) n from episodes group by method)")"
 done
+# the curve's table (added after it ran; it reads the three stores only)
+python - <<PY
+import csv, json, sqlite3
+from harness.stats import wilson_interval
+with open("results/policy/long_chains/${TASK}_head_curve.csv", "w", newline="") as f:
+    out = csv.writer(f)
+    out.writerow(["head_steps", "method", "split", "seed_start", "episodes", "successes", "wilson_lo", "wilson_hi", "failures", "checkpoint_hash"])
+    for h in (3000, 6000, 12000):
+        db = sqlite3.connect(f"runs/$TASK/valid_h{h}/results.sqlite")
+        for method, hash_, n, k, first in db.execute("select method, checkpoint_hash, count(*), sum(success_once), min(seed) from episodes group by method, checkpoint_hash order by method"):
+            reasons = dict(db.execute("select failure_reason, count(*) from episodes where method = ? and checkpoint_hash = ? and success_once = 0 group by 1", (method, hash_)).fetchall())
+            lo, hi = wilson_interval(k, n)
+            out.writerow([h, method, "valid", first, n, k, round(lo, 4), round(hi, 4), json.dumps(reasons), hash_])
+PY
