@@ -38,6 +38,7 @@ class WipeDesk(RigTask):
     AREA_CENTER_X = (0.03, 0.07)  # m, where the area's centre is drawn along x (was 0.02-0.12: see _initialize_episode)
     GRASP_DEPTH = 0.012  # m, TCP below the sponge top when grasping
     HIDDEN_Z = -0.5  # where a wiped spot goes
+    LISTED_LEFT = 10  # failure_detail lists the spots left when there are at most this many
 
     # -- scene -------------------------------------------------------------------------
     def _load_scene(self, options: dict):
@@ -94,7 +95,13 @@ class WipeDesk(RigTask):
         return {"success": torch.tensor([bool(self.wiped.all())]), "spots_wiped": torch.tensor([int(self.wiped.sum())])}
 
     def failure_detail(self) -> str:
-        return f"{int(self.wiped.sum())}/{self.N_SPOTS} spots wiped"
+        """The count, and where the spots left lie (cm from the dirt area's centre, world x then y;
+        the expert's lanes run along x and step along y), so a row says which part of the wipe fell short."""
+        detail = f"{int(self.wiped.sum())}/{self.N_SPOTS} spots wiped"
+        left = (self.spot_xy[~self.wiped] - self.area_center[:2]) * 100.0
+        if len(left) == 0 or len(left) > self.LISTED_LEFT:
+            return detail
+        return detail + "; left at (cm from the area's centre) " + ", ".join(f"({x:+.1f}, {y:+.1f})" for x, y in left)
 
     # -- expert ------------------------------------------------------------------------
     def expert(self):

@@ -54,6 +54,8 @@ def test_wipe_desk(envs):
         t.sponge.set_pose(sapien.Pose(p=[xy[0], xy[1], t.SPONGE_HALF[2]]))
         t._after_control_step()
     assert t.wiped.sum() == t.N_SPOTS - 1 and not t.is_success()
+    x, y = (t.spot_xy[0] - t.area_center[:2]) * 100.0
+    assert t.failure_detail() == f"49/50 spots wiped; left at (cm from the area's centre) ({x:+.1f}, {y:+.1f})"
     t.sponge.set_pose(sapien.Pose(p=[*t.spot_xy[0], t.SPONGE_HALF[2]]))
     t._after_control_step()
     assert t.is_success()
