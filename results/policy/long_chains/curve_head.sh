@@ -7,7 +7,14 @@
 # demos and overrides; constant learning rate, so resuming is training on) to 6000 and 12000 steps, each step count
 # evaluated on 20 validation seeds (closed loop) and 10 plain validation demos (open loop). Declared before it ran:
 # the checkpoint rule of scripts/learning_curve.py (most validation successes, then the lowest open-loop error, then
-# the earliest); test seeds are not touched by the curve. TASK=put_cup_in_cabinet (default) or wipe_desk; resumable.
+# the earliest); test seeds are not touched by the curve. TASK=put_cup_in_cabinet (default), wipe_desk or
+# open_fridge; resumable.
+# open_fridge (added before it ran, session of 2026-12-24, fourth): its lead head (3000 steps) solves 8 / 10 of its
+# training seeds closed loop (act3d_planner; issue 16 asks 9), failing as before at the pull (the grasp's wrist
+# 11-13 deg off, results/lead/NOTES.md). `TASK=open_fridge STEPS=6000 bash curve_head.sh`: the same rule on validation
+# seeds picks 3000 or 6000, and that pick becomes open_fridge's head budget in lead.toml (the methods under the head
+# retrained if it moves); the training seeds (`harness eval ... --episodes 10 --seed-start 0`) are reported for both,
+# never a criterion of the rule.
 set -euo pipefail
 cd "$(dirname "$0")/../../.."
 export PATH=$PWD/.venv/bin:$PATH VIRTUAL_ENV=$PWD/.venv
