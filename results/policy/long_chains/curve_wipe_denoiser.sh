@@ -2,7 +2,7 @@
 # Issue 16: wipe_desk's chained_diffuser under its 6000-step head (curve_wipe.sh's pick) solved 7 / 20 validation
 # seeds and 3 / 20 test seeds; 10 of its 17 test failures and 10 of its 13 validation failures wiped 43-49 of the 50
 # spots. Rerun with the failure detail that lists the spots left (validation seeds only; runs/wipe_desk/near_miss):
-# every spot left lies 11-14.5 cm out along x, at the dirt area's far edge, and a recorded episode (500010) shows why:
+# 21 of the 24 spots left lie 11-14.5 cm out along x, at the dirt area's far edge, and a recorded episode (500010) shows why:
 # the sampled wipe segment's far turns reach 15.8, 14.3, 12.4 cm past the area's centre, each lane shorter than the
 # last, where the demos' resampled segments (50 poses, the denoiser's target) turn at 18.0-18.2 cm and the near turns
 # are right (-19.1, -17.7 cm against -17.6..-17.8). The executor follows what it is given (the TCP reached 19.8 cm
