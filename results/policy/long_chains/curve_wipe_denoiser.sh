@@ -19,11 +19,12 @@ cd "$(dirname "$0")/../../.."
 export PATH=$PWD/.venv/bin:$PATH VIRTUAL_ENV=$PWD/.venv
 TASK=wipe_desk
 out=runs/$TASK/denoiser_h6000
-head=runs/wipe_desk/valid_h6000/checkpoints/$TASK/act3d_planner/seed0
-if [ ! -e $out/step_24000 ]; then  # curve_wipe.sh's 24000-step denoiser under that head (the lead's, copied in)
+curve=runs/$TASK/valid_h6000/checkpoints/$TASK  # curve_wipe.sh's H = 6000 models (the lead's, copied in)
+head=$curve/act3d_planner/seed0
+if [ ! -e $out/step_24000 ]; then  # its 24000-step denoiser under that head
     mkdir -p $out
-    cp -r runs/wipe_desk/valid_h6000/checkpoints/$TASK/chained_diffuser/seed0 $out/train
-    cp -r runs/wipe_desk/valid_h6000/checkpoints/$TASK/chained_diffuser/seed0 $out/step_24000
+    cp -r $curve/chained_diffuser/seed0 $out/train
+    cp -r $curve/chained_diffuser/seed0 $out/step_24000
 fi
 python scripts/learning_curve.py --task $TASK --method chained_diffuser --demos runs/benchmark/lead/demos/$TASK \
     --steps 24000 ${STEPS:-48000} --valid-demos demos/${TASK}_valid10 --out $out --workers 2 \
