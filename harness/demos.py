@@ -349,7 +349,8 @@ def record(task: str, episodes: int, out_dir: Path, seed_start: int | None = Non
     DART-style perturbed demonstrations; None or one with every setting 0: plain demos.
     `views` (KeyframeViews) adds perturbed observations at the sample starts. A folder holds
     one setting of both, and demos of one version of the task's file (registry.task_source:
-    its scene and expert): recording other settings into it, or into a folder whose files
+    its scene and expert; or of the earlier versions the task declares equal,
+    registry.demo_sources): recording other settings into it, or into a folder whose files
     another version of the task recorded, is refused (files older than the hash are taken
     as they are)."""
     if perturbation is not None and not perturbation.active:
@@ -359,7 +360,7 @@ def record(task: str, episodes: int, out_dir: Path, seed_start: int | None = Non
     wanted = {"perturbation": None if perturbation is None else perturbation.settings(),
               "keyframe_views": None if views is None else views.settings()}
     cls = registry.task_class(task)
-    source = registry.task_source(task)
+    source, *same = registry.demo_sources(task)
     seed_start = registry.TRAIN_SEED_START if seed_start is None else seed_start
     resolution = resolution or rig.DEFAULT_RESOLUTION
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -372,11 +373,12 @@ def record(task: str, episodes: int, out_dir: Path, seed_start: int | None = Non
         if path.exists() and is_complete(path):
             found = recorded_settings(path)
             found_source = found.pop("task_source")
-            if found_source not in (None, source):
+            if found_source not in (None, source, *same):
                 raise ValueError(f"{path} was recorded by another version of tasks/{task}.py (its scene or expert: "
                                  f"file hash {found_source}, now {source}), so it would mix two "
                                  f"versions' demos: record into another folder, or delete this folder's {task} files to "
-                                 f"record them again")
+                                 f"record them again (or, where that version differs from this one in nothing a demo "
+                                 f"holds, list {found_source} in the task's DEMOS_SAME_AS)")
             if found != wanted:
                 diff = [k for k in wanted if found[k] != wanted[k]]
                 raise ValueError(f"{path} was recorded with {', '.join(f'{k} {found[k]}' for k in diff)}, not "

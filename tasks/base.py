@@ -51,6 +51,11 @@ class RigTask(BaseEnv):
     CONTROL_STEP_BUDGET = 600  # control steps (20 Hz) before an episode is a timeout
     MACRO_STEP_BUDGET = 10  # policy calls before an episode is a timeout
     PLANNER_IGNORE: tuple[str, ...] = ()  # entities the free-move planner may touch
+    # Hashes (registry.task_source) of earlier versions of the task's file whose demos this
+    # version's equal: edits that changed no scene, expert or success check (a failure
+    # message, a comment), each named beside its hash. Demo folders those versions recorded
+    # stay usable (harness.demos.record); an edit that changes what a demo holds lists nothing.
+    DEMOS_SAME_AS: tuple[str, ...] = ()
 
     SUPPORTED_ROBOTS = ["panda"]
     SUPPORTED_REWARD_MODES = ["none", "sparse"]

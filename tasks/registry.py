@@ -90,6 +90,12 @@ def task_source(task: str) -> str:
     return hashlib.sha256(source.read_bytes()).hexdigest()[:12]
 
 
+def demo_sources(task: str) -> tuple[str, ...]:
+    """The task_source hashes whose demos are today's: this version's, then the earlier
+    versions its class declares equal (RigTask.DEMOS_SAME_AS)."""
+    return (task_source(task), *task_class(task).DEMOS_SAME_AS)
+
+
 def check_variation(task: str, variation: int) -> None:
     cls = task_class(task)
     if not 0 <= variation < len(cls.VARIATIONS):

@@ -39,6 +39,9 @@ class WipeDesk(RigTask):
     GRASP_DEPTH = 0.012  # m, TCP below the sponge top when grasping
     HIDDEN_Z = -0.5  # where a wiped spot goes
     LISTED_LEFT = 10  # failure_detail lists the spots left when there are at most this many
+    # 711ddbffbd35: before failure_detail listed the spots left; 2f299f695d39: before this
+    # list (nothing else changed in either)
+    DEMOS_SAME_AS = ("711ddbffbd35", "2f299f695d39")
 
     # -- scene -------------------------------------------------------------------------
     def _load_scene(self, options: dict):

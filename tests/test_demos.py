@@ -119,9 +119,22 @@ def test_demos_of_another_version_of_the_task_are_not_mixed_in(demo_dir, monkeyp
     with pytest.raises(KeyError, match="unknown task"):
         registry.task_source("no_such_task")
     monkeypatch.setattr(registry, "task_source", lambda task: "0123456789ab")
-    with pytest.raises(ValueError, match=f"another version of tasks/{TASK}.py.*{source}, now 0123456789ab"):
+    with pytest.raises(ValueError, match=f"another version of tasks/{TASK}.py.*{source}, now 0123456789ab.*DEMOS_SAME_AS"):
         demos.record(TASK, len(files) + 1, demo_dir, progress=False)
     assert sorted(demo_dir.glob("*")) == files  # nothing recorded, nothing removed
+    # a version the task declares equal (an edit to nothing a demo holds) keeps the folder
+    monkeypatch.setattr(registry.task_class(TASK), "DEMOS_SAME_AS", (source,))
+    assert registry.demo_sources(TASK) == ("0123456789ab", source)
+    kept = [o.status for o in demos.record(TASK, len(files), demo_dir, progress=False)]
+    assert kept == ["skipped"] * len(files)
+
+
+def test_declared_earlier_versions_are_hashes_of_other_versions():
+    from tasks import registry
+
+    for task in registry.TASKS:
+        current, *same = registry.demo_sources(task)
+        assert all(len(h) == 12 and set(h) <= set("0123456789abcdef") and h != current for h in same), task
 
 
 def test_reader_rejects_empty_folder(tmp_path):
