@@ -11,7 +11,6 @@ the demo does leaves the closed-loop shortfall to the live observation.
 """
 
 import argparse
-import os
 from pathlib import Path
 
 import numpy as np
@@ -44,10 +43,10 @@ def main() -> None:
     ap.add_argument("--samples", type=int, default=2, help="segments sampled per demo (seeds 0..N-1)")
     ap.add_argument("--no-blend", action="store_true", help="the sampled segment as it is (diffuser.blend_ends off)")
     args = ap.parse_args()
-    os.environ.setdefault("OMP_NUM_THREADS", "1")
     import chained_policy as cp
 
     from harness.evaluate import policy_inputs
+    from harness.workers import policy_threads  # the thread count closed-loop evaluation samples at
 
     wipes = {}
     for s in cp.read_dataset(args.demos):
@@ -60,27 +59,26 @@ def main() -> None:
             wipes[name] = (length, s)
     if not wipes:
         raise SystemExit(f"{args.demos}: no demo samples with segments")
-    for ckpt in args.checkpoints:
-        policy = cp.Policy.load(ckpt)
-        if args.no_blend:
-            policy.blend_ends = False
-        print(f"\n{ckpt} (blend_ends {policy.blend_ends})")
-        short = []
-        for name, (length, s) in sorted(wipes.items()):
-            demo = far_turns(np.asarray(s["segment"])[:, 0])
-            obs = policy_inputs(s, list(policy.cameras), s["proprio"], s["instruction_tokens"], s["instruction_mask"])
-            rows = []
-            for k in range(args.samples):
-                policy.reseed(k)
-                out = policy.act(obs)
-                sampled = far_turns(np.asarray(out["segment"])[:, 0])
-                rows.append(sampled)
-                short += [d - t for d, t in zip(demo, sampled)]
-            fmt = lambda xs: "[" + ", ".join(f"{100 * v:.1f}" for v in xs) + "]"
-            print(f"{name}: demo far turns (cm, world x) {fmt(demo)}; sampled " + "; ".join(fmt(r) for r in rows))
-        if short:
-            print(f"far turns short of the demo's (cm, paired in order): median {100 * np.median(short):.1f}, "
-                  f"mean {100 * np.mean(short):.1f}, n {len(short)}")
+    with policy_threads():
+        for ckpt in args.checkpoints:
+            policy = cp.Policy.load(ckpt)
+            if args.no_blend:
+                policy.blend_ends = False
+            print(f"\n{ckpt} (blend_ends {policy.blend_ends})")
+            short = []
+            for name, (_, s) in sorted(wipes.items()):
+                demo = far_turns(np.asarray(s["segment"])[:, 0])
+                obs = policy_inputs(s, list(policy.cameras), s["proprio"], s["instruction_tokens"], s["instruction_mask"])
+                rows = []
+                for k in range(args.samples):
+                    policy.reseed(k)
+                    rows.append(far_turns(np.asarray(policy.act(obs)["segment"])[:, 0]))
+                    short += [d - t for d, t in zip(demo, rows[-1])]
+                fmt = lambda xs: "[" + ", ".join(f"{100 * v:.1f}" for v in xs) + "]"
+                print(f"{name}: demo far turns (cm, world x) {fmt(demo)}; sampled " + "; ".join(fmt(r) for r in rows))
+            if short:
+                print(f"far turns short of the demo's (cm, paired in order): median {100 * np.median(short):.1f}, "
+                      f"mean {100 * np.mean(short):.1f}, n {len(short)}")
 
 
 if __name__ == "__main__":
