@@ -160,6 +160,17 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--command-line", default=None, help="the command that produced the results, for the header")
     p.add_argument("--wall", default=None, help="its wall time, for the header (default: the sweep's own record of its runs)")
     _add_json(p)
+    r = sub.add_parser("results", help="a results store's episode rows as CSV, to commit, and back into a store").add_subparsers(dest="results_command", required=True)
+    p = r.add_parser("export", help="the store's rows (every column) as CSV: the form a table's episodes are committed in")
+    p.add_argument("store", help="results store (results.sqlite)")
+    p.add_argument("csv", help="CSV file to write")
+    p.add_argument("--tasks", nargs="+", default=None, help="only these tasks' rows")
+    p.add_argument("--methods", nargs="+", default=None, help="only these methods' rows")
+    _add_json(p)
+    p = r.add_parser("import", help="rows of CSV exports into a store (a new checkout's store goes on from committed rows)")
+    p.add_argument("csv", nargs="+", help="CSV files written by harness results export")
+    p.add_argument("--into", required=True, help="results store to add them to (created if absent)")
+    _add_json(p)
     p = sub.add_parser("leaderboard", help="one paired ranking per task across results stores of different runs")
     p.add_argument("stores", nargs="+", help="results stores (results.sqlite) of runs, machines or commits")
     p.add_argument("--out", required=True, help="folder for README.md, index.html, ranking.csv, episodes.csv, plots/")
@@ -224,6 +235,10 @@ def main(argv: list[str] | None = None) -> int:
         from harness import report
 
         return report.main(args)
+    if args.command == "results":
+        from harness import results
+
+        return results.main(args)
     if args.command == "leaderboard":
         from harness import leaderboard
 

@@ -3,7 +3,9 @@ an SQLite file, written in its own transaction as soon as the episode ends (atom
 at any moment leaves whole rows only). The episode key + method + checkpoint + camera
 setting is the primary key, so no episode can be counted twice; `merge` copies shards
 into one store, refusing duplicates, and `gaps` lists planned episodes with no row.
-Read with polars: `harness.results.read(path)`.
+Read with polars: `harness.results.read(path)`. A store stays in runs/ (not in git);
+`export_csv` / `import_csv` (`harness results export|import`) carry its rows as CSV, the
+form a results table's episodes are committed in and a new checkout's store goes on from.
 """
 
 from __future__ import annotations
@@ -11,6 +13,7 @@ from __future__ import annotations
 import datetime
 import json
 import sqlite3
+import sys
 from pathlib import Path
 
 KEY = ("task", "method", "checkpoint_hash", "camera", "variation", "episode_index", "seed")
@@ -157,3 +160,134 @@ def merge_new(out: str | Path, shard: str | Path) -> int:
             append(out, row)
             n += 1
     return n
+
+
+# A store lives in the sweep's folder (runs/, ignored by git) and does not travel with a
+# clone; the episodes a results table was made from are committed as CSV (every column, one
+# row per episode) and imported into a new checkout's store to go on from them.
+
+class CsvError(ValueError):
+    pass
+
+
+def export_csv(store: str | Path, path: str | Path, tasks: list[str] | None = None,
+               methods: list[str] | None = None) -> int:
+    """Write the store's rows (only `tasks` / `methods` where given) as CSV with every
+    column, in the store's order; returns how many rows."""
+    import csv
+
+    if not Path(store).is_file():
+        raise CsvError(f"{store}: no results store there (harness sweep / harness eval write one)")
+    out = [r for r in rows(store) if (not tasks or r["task"] in tasks) and (not methods or r["method"] in methods)]
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(f"{path}.part")
+    with open(tmp, "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(COLUMNS))
+        w.writeheader()
+        for r in out:
+            w.writerow({k: r.get(k) for k in COLUMNS})
+    tmp.replace(path)  # a kill mid-write leaves the old file whole
+    return len(out)
+
+
+def _typed(path, line: int, name: str, text: str):
+    kind = COLUMNS[name]
+    if text == "":
+        if "NOT NULL" in kind:
+            raise CsvError(f"{path}, line {line}: column {name} is empty (it may not be)")
+        return None
+    try:
+        return int(text) if kind.startswith("INTEGER") else float(text) if kind.startswith("REAL") else text
+    except ValueError:
+        raise CsvError(f"{path}, line {line}: column {name} holds {text!r}, not {kind.split()[0].lower()}") from None
+
+
+def read_csv_rows(path: str | Path) -> list[dict]:
+    """The rows of a CSV written by export_csv, typed as the store's columns; a file with
+    an unknown or missing key column, a short (truncated) row or a value of the wrong kind
+    is refused whole, naming the line."""
+    import csv
+
+    try:
+        f = open(path, newline="")
+    except OSError as e:
+        raise CsvError(f"{path}: cannot read it ({e.strerror})") from None
+    with f:
+        reader = csv.reader(f)
+        header = next(reader, None)
+        if not header:
+            raise CsvError(f"{path}: empty (export one with `harness results export STORE CSV`)")
+        unknown = [h for h in header if h not in COLUMNS]
+        missing = [k for k in COLUMNS if "NOT NULL" in COLUMNS[k] and k not in header]
+        if unknown or missing:
+            raise CsvError(f"{path}: not a results export: "
+                           + "; ".join(([f"unknown columns {unknown}"] if unknown else [])
+                                       + ([f"missing columns {missing}"] if missing else [])))
+        out = []
+        for values in reader:
+            line = reader.line_num
+            if len(values) != len(header):
+                raise CsvError(f"{path}, line {line}: {len(values)} fields, the header has {len(header)} "
+                               "(a truncated or hand-edited file?)")
+            out.append({h: _typed(path, line, h, v) for h, v in zip(header, values)})
+    return out
+
+
+def import_csv(paths: list[str | Path], store: str | Path) -> dict:
+    """Copy the rows of CSV exports into `store` in one transaction (all or none). A row
+    whose key the store holds already is skipped when it is the same episode (importing
+    twice changes nothing) and refused when it differs. Returns {"added", "already"}."""
+    incoming: dict[tuple, dict] = {}
+    for p in paths:
+        for r in read_csv_rows(p):
+            key = tuple(r[k] for k in KEY)
+            if key in incoming and incoming[key] != r:
+                raise CsvError(f"{p}: episode {list(key)} appears twice with different contents")
+            incoming[key] = r
+    con = connect(store)
+    try:
+        names = [d[0] for d in con.execute("SELECT * FROM episodes LIMIT 0").description]
+        have = {}
+        for row in con.execute("SELECT * FROM episodes"):
+            r = dict(zip(names, row))
+            have[tuple(r[k] for k in KEY)] = r
+        added, already = [], 0
+        for key, r in incoming.items():
+            if key in have:
+                old = {k: have[key].get(k) for k in r}
+                if old != r:
+                    diff = sorted(k for k in r if old[k] != r[k])
+                    raise CsvError(f"{store}: episode {list(key)} is stored with other {', '.join(diff)}; "
+                                   "import into a new store to keep both")
+                already += 1
+            else:
+                added.append(r)
+        con.execute("BEGIN IMMEDIATE")
+        try:
+            for r in added:
+                con.execute(f"INSERT INTO episodes ({', '.join(r)}) VALUES ({', '.join('?' for _ in r)})", list(r.values()))
+            con.execute("COMMIT")
+        except BaseException:
+            con.execute("ROLLBACK")
+            raise
+    finally:
+        con.close()
+    return {"added": len(added), "already": already}
+
+
+def main(args) -> int:
+    """`harness results export STORE CSV` / `harness results import CSV... --into STORE`."""
+    try:
+        if args.results_command == "export":
+            n = export_csv(args.store, args.csv, args.tasks, args.methods)
+            summary = {"csv": str(args.csv), "rows": n}
+            text = f"{n} episode rows -> {args.csv}"
+        else:
+            summary = import_csv(args.csv, args.into)
+            summary["store"] = str(args.into)
+            text = f"{summary['added']} episode rows added to {args.into} ({summary['already']} held already)"
+    except (CsvError, sqlite3.Error) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    print(json.dumps(summary) if args.json else text)
+    return 0
