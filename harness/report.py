@@ -332,6 +332,16 @@ def build(results_path: str, out_dir: str, title: str, label: str | None = None,
     df = store.read(results_path)
     if df.height == 0:
         raise ValueError(f"{results_path}: no episodes stored; run harness eval or harness sweep first")
+    twice = (df.group_by(["task", "method", "camera", "variation", "episode_index", "seed", "train_seed"])
+             .agg(pl.col("checkpoint_hash").unique().sort().alias("hashes")).filter(pl.col("hashes").list.len() > 1))
+    if twice.height:  # e.g. a cell evaluated again after its checkpoint was retrained: its episodes would count twice
+        r = twice.sort(["task", "method", "seed"]).row(0, named=True)
+        raise ValueError(
+            f"{results_path}: {twice.height} episodes are stored under more than one checkpoint of the same method "
+            f"(first: {r['task']} {r['method']} seed {r['seed']}, checkpoints {', '.join(r['hashes'])}); a cell is one "
+            "checkpoint's episodes: keep one checkpoint's rows (export the other's with `harness results export "
+            "STORE CSV --tasks T --methods M` if wanted, then `sqlite3 STORE \"delete from episodes where "
+            "checkpoint_hash = 'HASH'\"`) and report again")
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     meta_path = Path(results_path).with_name("ablation.json")

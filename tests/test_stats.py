@@ -118,3 +118,20 @@ def test_paired_comparisons_pool_over_tasks(tmp_path):
     assert "| open_box | default | chained_diffuser | expert | 3 | 0 | 3 |" in text
     rows = text.split("## Paired comparisons")[1].splitlines()[4]
     assert rows.startswith("| all tasks (pooled)")  # pooled rows lead the table
+
+
+def test_report_refuses_an_episode_stored_under_two_checkpoints_of_one_method(tmp_path):
+    from harness import report
+    from harness import results as store
+
+    db = tmp_path / "r.sqlite"
+    for i in range(3):
+        base = {"task": "push_button", "method": "chained_diffuser", "camera": "default", "variation": 0, "episode_index": i,
+                "seed": 1000000 + i, "train_seed": 0, "macro_steps": 3, "control_steps": 100, "success_once": True,
+                "success_at_end": True}
+        store.append(db, dict(base, checkpoint_hash="aaaa"))
+        if i == 1:  # the cell evaluated again after a retraining: seed 1000001 would count twice
+            store.append(db, dict(base, checkpoint_hash="bbbb"))
+    with pytest.raises(ValueError, match="1 episodes are stored under more than one checkpoint.*seed 1000001, checkpoints aaaa, bbbb"):
+        report.build(str(db), str(tmp_path / "out"), "t")
+    assert not (tmp_path / "out" / "README.md").exists()
