@@ -7,6 +7,11 @@
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 [ $# -ge 1 ] || { echo "usage: bash results/lead/training_seeds.sh TASK... (tasks whose lead sweep has trained them)" >&2; exit 2; }
+if [ -n "$(git status --porcelain --untracked-files=no)" ]; then
+  echo "tracked files differ from HEAD (git status): commit them first (after a sweep, its remade table), or every" \
+    "row here carries the commit with -dirty" >&2
+  exit 2
+fi
 store=runs/benchmark/lead/training_seeds.sqlite
 methods="chained_diffuser act3d_planner"
 mkdir -p results/lead/training_seeds
