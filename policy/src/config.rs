@@ -189,6 +189,24 @@ pub struct DiffuserConfig {
     /// it existed load as false (the sampled segment as it is).
     #[serde(default)]
     pub blend_ends: bool,
+    /// Where the denoiser sees a segment's waypoint positions: `workspace` (each position
+    /// normalised to [-1, 1] over the demos' workspace box, MODEL.md's) or `line` (each
+    /// waypoint's offset from the straight line between the segment's held ends, in units of
+    /// the distance between those ends, at least 2 cm: a gripper step of a few millimetres
+    /// is then ~0 everywhere, not a few thousandths of a 30 cm unit). `line` needs both ends
+    /// held: `inpaint_endpoints` and a keypose head. Checkpoints written before it existed
+    /// load as `workspace`.
+    #[serde(default)]
+    pub position_frame: PositionFrame,
+}
+
+/// How the denoiser sees waypoint positions (`DiffuserConfig::position_frame`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum PositionFrame {
+    #[default]
+    Workspace,
+    Line,
 }
 
 /// The sampler of a trained denoiser (`DiffuserConfig::sampler`).
@@ -225,6 +243,7 @@ impl DiffuserConfig {
             sampler: Sampler::Ddpm,
             sampling_steps: None,
             blend_ends: false,
+            position_frame: PositionFrame::Workspace,
         }
     }
 }
@@ -605,6 +624,13 @@ impl Config {
                     return err(format!("diffuser.sampling_steps: the ddim sampler needs a step count in 2..={} (diffuser.denoising_steps), got {other:?}", d.denoising_steps));
                 }
             }
+            if d.position_frame == PositionFrame::Line && !(d.inpaint_endpoints && self.has_keypose_head()) {
+                return err(format!(
+                    "diffuser.position_frame = \"line\": offsets from the line between a segment's held ends need both ends held (diffuser.inpaint_endpoints = true and a keypose head; method {}{}); use \"workspace\"",
+                    self.method,
+                    if d.inpaint_endpoints { "" } else { ", inpaint_endpoints false" }
+                ));
+            }
             if d.prediction_type != PredictionType::Sample && self.method == Method::Act3dRegression {
                 return err("diffuser.prediction_type: act3d_regression regresses the segment in one pass: use \"sample\"".into());
             }
@@ -697,6 +723,18 @@ mod tests {
         value["backbone"].as_object_mut().unwrap().remove("kind");
         assert_eq!(Config::from_json(&value.to_string()).unwrap().backbone.kind, BackboneKind::Small);
         assert_eq!(Config::preset("paper", "act3d_planner").unwrap().backbone.kind, BackboneKind::ClipRn50);
+    }
+
+    #[test]
+    fn a_config_written_before_position_frames_existed_reads_the_workspace_frame() {
+        let c = Config::preset("cpu", "chained_diffuser").unwrap();
+        let mut value: serde_json::Value = serde_json::from_str(&c.to_json()).unwrap();
+        value["diffuser"].as_object_mut().unwrap().remove("position_frame");
+        assert_eq!(Config::from_json(&value.to_string()).unwrap().diffuser.unwrap().position_frame, PositionFrame::Workspace);
+        value["diffuser"]["position_frame"] = serde_json::json!("line");
+        assert_eq!(Config::from_json(&value.to_string()).unwrap().diffuser.unwrap().position_frame, PositionFrame::Line);
+        value["diffuser"]["position_frame"] = serde_json::json!("chord");
+        assert!(Config::from_json(&value.to_string()).unwrap_err().to_string().contains("position_frame"));
     }
 
     #[test]

@@ -12,7 +12,7 @@ use tch::{nn, nn::Module, Kind, Tensor};
 use crate::act3d::Scene;
 use crate::attention::{Attention, Rotary3d, Tokens};
 use crate::workspace::Workspace;
-use crate::config::{Config, DiffuserConfig, Method, Sampler};
+use crate::config::{Config, DiffuserConfig, Method, PositionFrame, Sampler};
 use crate::diffusion::{sampling_schedule, sinusoidal, ChannelSchedules, NoiseSchedule, PredictionType};
 use crate::rng::Rng;
 
@@ -65,11 +65,84 @@ pub fn rotation_6d_to_quaternion(r6: &[f64; 6]) -> [f64; 4] {
     [q.w, q.i, q.j, q.k]
 }
 
-/// Segments (B, S, 8: xyz, wxyz, gripper) -> diffusion targets (B, S, 9) and grippers (B, S).
-pub fn segment_to_x0(segment: &Tensor, ws: &Workspace) -> (Tensor, Tensor) {
-    let seg = segment.to_kind(Kind::Float);
-    let xyz = normalise_positions(&seg.narrow(2, 0, 3), ws);
-    (Tensor::cat(&[xyz, quaternion_to_6d(&seg.narrow(2, 3, 4))], 2), seg.select(2, 7))
+/// The shortest distance between a segment's ends that `PositionFrame::Line` takes as its
+/// unit: a gripper step's ends are a few millimetres apart, and its offsets from the line (at
+/// most 1.4 cm in the lead demos) stay within a unit or so.
+pub const LINE_FRAME_MIN_UNIT_M: f64 = 0.02;
+
+/// The bound `clip_sample` puts on line-frame positions: the lead demos' segments (close_door,
+/// open_fridge, push_button) stray from their end-to-end line by at most 2.9 units on an axis
+/// (99% within 1.4), so 3 keeps every demo segment and stops a wild prediction.
+pub const LINE_FRAME_CLIP: f64 = 3.0;
+
+/// Where a batch of segments' waypoint positions live for the network.
+pub enum Frame {
+    /// Normalised to [-1, 1] over the workspace box.
+    Workspace(Workspace),
+    /// Offsets from `line` (B, S, 3: world xyz, the straight line from each segment's first
+    /// waypoint to its last, evenly in the waypoint index) in units `unit` (B, 1, 1: metres,
+    /// the distance between the ends, at least LINE_FRAME_MIN_UNIT_M).
+    Line { line: Tensor, unit: Tensor },
+}
+
+impl Frame {
+    /// The frame of S-waypoint segments under `kind`: the workspace's, or the line from
+    /// `start` (B, 3) to `end` (B, 3), world xyz.
+    pub fn new(kind: PositionFrame, ws: &Workspace, start: &Tensor, end: Option<&Tensor>, s: i64) -> Frame {
+        match (kind, end) {
+            (PositionFrame::Workspace, _) => Frame::Workspace(*ws),
+            (PositionFrame::Line, Some(end)) => {
+                let (a, e) = (start.to_kind(Kind::Float).unsqueeze(1), end.to_kind(Kind::Float).unsqueeze(1));
+                let w = (Tensor::arange(s, (Kind::Float, a.device())) / (s - 1).max(1) as f64).view([1, s, 1]);
+                let unit = (&e - &a).square().sum_dim_intlist(-1, true, Kind::Float).sqrt().clamp_min(LINE_FRAME_MIN_UNIT_M);
+                Frame::Line { line: &a + (&e - &a) * w, unit }
+            }
+            (PositionFrame::Line, None) => unreachable!("validated: a line frame has a keypose head, so both ends"),
+        }
+    }
+
+    /// World xyz (B, S, 3) -> the network's positions.
+    pub fn positions_in(&self, xyz: &Tensor) -> Tensor {
+        match self {
+            Frame::Workspace(ws) => normalise_positions(xyz, ws),
+            Frame::Line { line, unit } => (xyz - line) / unit,
+        }
+    }
+
+    /// The network's positions (B, S, 3) -> world xyz.
+    pub fn positions_out(&self, x: &Tensor) -> Tensor {
+        match self {
+            Frame::Workspace(ws) => denormalise_positions(x, ws),
+            Frame::Line { line, unit } => line + x * unit,
+        }
+    }
+
+    /// `clip_sample`'s bound on a pose (B, S, 9): positions within the frame's range ([-1, 1],
+    /// or +-LINE_FRAME_CLIP), the 6D rotation within [-1, 1].
+    fn clip(&self, x: &Tensor) -> Tensor {
+        let bound = match self {
+            Frame::Workspace(_) => 1.0,
+            Frame::Line { .. } => LINE_FRAME_CLIP,
+        };
+        Tensor::cat(&[x.narrow(2, 0, 3).clamp(-bound, bound), x.narrow(2, 3, POSE_CHANNELS - 3).clamp(-1.0, 1.0)], 2)
+    }
+
+    /// Segments (B, S, 8: xyz, wxyz, gripper) -> diffusion targets (B, S, 9) and grippers (B, S).
+    pub fn segment_to_x0(&self, segment: &Tensor) -> (Tensor, Tensor) {
+        let seg = segment.to_kind(Kind::Float);
+        let xyz = self.positions_in(&seg.narrow(2, 0, 3));
+        (Tensor::cat(&[xyz, quaternion_to_6d(&seg.narrow(2, 3, 4))], 2), seg.select(2, 7))
+    }
+
+    /// One pose (B, 8) as waypoint `index` of the segment, in the network's space (B, 1, 9).
+    fn pose_at(&self, pose: &Tensor, index: i64) -> Tensor {
+        let p = pose.to_kind(Kind::Float).unsqueeze(1);
+        let xyz = match self {
+            Frame::Workspace(ws) => normalise_positions(&p.narrow(2, 0, 3), ws),
+            Frame::Line { line, unit } => (p.narrow(2, 0, 3) - line.narrow(1, index, 1)) / unit,
+        };
+        Tensor::cat(&[xyz, quaternion_to_6d(&p.narrow(2, 3, 4))], 2)
+    }
 }
 
 /// Keyposes (B, 8) -> the macro-action token's input (B, 10): normalised xyz, 6D, gripper.
@@ -174,16 +247,15 @@ pub struct DiffusionContext {
 }
 
 /// Waypoints of a segment known before sampling, in the network's space (B, 1, 9): the
-/// current pose (waypoint 0) and, with a keypose head, the keypose (waypoint S - 1).
+/// current pose (waypoint 0) and, with a keypose head, the keypose (waypoint S - 1); and the
+/// frame the segments are sampled in.
 pub struct KnownEnds {
     start: Option<Tensor>,
     end: Option<Tensor>,
+    pub frame: Frame,
 }
 
 impl KnownEnds {
-    pub fn none() -> KnownEnds {
-        KnownEnds { start: None, end: None }
-    }
 
     /// Overwrite the known waypoints of x (B, S, 9).
     fn apply(&self, x: &Tensor) -> Tensor {
@@ -298,10 +370,10 @@ impl Denoiser {
         }
     }
 
-    /// Network output (B, S, 10) for trajectories x (B, S, 9) at steps t (B,).
-    pub fn forward(&self, ctx: &DiffusionContext, x: &Tensor, t: &Tensor, ws: &Workspace) -> Tensor {
+    /// Network output (B, S, 10) for trajectories x (B, S, 9) in `frame` at steps t (B,).
+    pub fn forward(&self, ctx: &DiffusionContext, x: &Tensor, t: &Tensor, frame: &Frame) -> Tensor {
         let step_tok = self.step.forward(&sinusoidal(t, self.dim)).unsqueeze(1); // (B, 1, F)
-        let rot = self.rotary.encode(&denormalise_positions(&x.narrow(2, 0, 3), ws));
+        let rot = self.rotary.encode(&frame.positions_out(&x.narrow(2, 0, 3)));
         let mut h = self.trajectory_in.forward(x) + self.index.unsqueeze(0);
         for (layer, (k, v)) in self.layers.iter().zip(&ctx.keys_values) {
             let step = Tokens { features: &step_tok, rotary: &ctx.zero_rotary, mask: None };
@@ -325,21 +397,30 @@ impl Denoiser {
         Tensor::from_slice(&v).view(shape).to_device(device)
     }
 
+    /// The frame of segments from `start` (B, 3) to `end` (B, 3) (world xyz; the end only
+    /// matters, and must be given, for the line frame).
+    fn frame(&self, ws: &Workspace, start: &Tensor, end: Option<&Tensor>) -> Frame {
+        Frame::new(self.cfg.position_frame, ws, start, end, self.cfg.segment_length)
+    }
+
     /// The known ends of segments starting at `current` (B, 8: xyz, wxyz, gripper) and, for
-    /// a network with a macro-action token, ending at `keypose` (B, 8); none unless
-    /// `inpaint_endpoints`.
+    /// a network with a macro-action token, ending at `keypose` (B, 8), with their frame;
+    /// none held unless `inpaint_endpoints`.
     pub fn known_ends(&self, current: &Tensor, keypose: Option<&Tensor>, ws: &Workspace) -> KnownEnds {
-        let x0 = |pose: &Tensor| segment_to_x0(&pose.unsqueeze(1), ws).0;
-        self.held(x0(current), keypose.map(x0))
+        let xyz = |pose: &Tensor| pose.to_kind(Kind::Float).narrow(1, 0, 3);
+        let frame = self.frame(ws, &xyz(current), keypose.map(xyz).as_ref());
+        let s = self.cfg.segment_length;
+        let (start, end) = (frame.pose_at(current, 0), keypose.map(|k| frame.pose_at(k, s - 1)));
+        self.held(start, end, frame)
     }
 
     /// Known ends already in the network's space (B, 1, 9): none unless
     /// `inpaint_endpoints`; the end only for a network with a macro-action token.
-    fn held(&self, start: Tensor, end: Option<Tensor>) -> KnownEnds {
+    fn held(&self, start: Tensor, end: Option<Tensor>, frame: Frame) -> KnownEnds {
         if !self.cfg.inpaint_endpoints {
-            return KnownEnds::none();
+            return KnownEnds { start: None, end: None, frame };
         }
-        KnownEnds { start: Some(start), end: end.filter(|_| self.macro_action.is_some()) }
+        KnownEnds { start: Some(start), end: end.filter(|_| self.macro_action.is_some()), frame }
     }
 
     /// Training loss of a batch of target segments (B, S, 8): the diffusion noise MSE (or,
@@ -348,11 +429,14 @@ impl Denoiser {
     /// segment does not count; a batch of none gives 0). With `inpaint_endpoints` the
     /// segment's own ends are held in the input, as in sampling.
     pub fn loss(&self, rng: &mut Rng, ctx: &DiffusionContext, segment: &Tensor, weights: &Tensor, ws: &Workspace, regression: bool) -> (Tensor, Tensor) {
-        let (x0, grip) = segment_to_x0(segment, ws);
-        let (b, s) = (x0.size()[0], x0.size()[1]);
+        let s = segment.size()[1];
+        let xyz = segment.to_kind(Kind::Float).narrow(2, 0, 3);
+        let frame = self.frame(ws, &xyz.select(1, 0), Some(&xyz.select(1, s - 1)));
+        let (x0, grip) = frame.segment_to_x0(segment);
+        let b = x0.size()[0];
         let dev = x0.device();
         let k = self.cfg.denoising_steps as usize;
-        let known = self.held(x0.narrow(1, 0, 1), Some(x0.narrow(1, s - 1, 1)));
+        let known = self.held(x0.narrow(1, 0, 1), Some(x0.narrow(1, s - 1, 1)), frame);
         let (input, t, target) = if regression {
             (known.apply(&x0.zeros_like()), vec![k - 1; b as usize], x0.shallow_clone())
         } else {
@@ -365,7 +449,7 @@ impl Denoiser {
             };
             (known.apply(&xt), t, target)
         };
-        let out = self.forward(ctx, &input, &self.steps_tensor(&t, dev), ws);
+        let out = self.forward(ctx, &input, &self.steps_tensor(&t, dev), &known.frame);
         let mask = known.loss_mask(s, dev);
         let w = weights.to_kind(Kind::Float).view([b, 1, 1]);
         let samples = w.sum(Kind::Float).clamp_min(1.0);
@@ -379,15 +463,16 @@ impl Denoiser {
 
     /// Sample segments: K ancestral DDPM steps (Eq. 5) from x_K ~ N(0, I), or the config's
     /// `sampling_steps` deterministic DDIM steps, or one pass for the regression baseline.
-    /// Returns x0 (B, S, 9) normalised and gripper probabilities (B, S).
-    pub fn sample(&self, rng: &mut Rng, ctx: &DiffusionContext, ws: &Workspace, regression: bool, known: &KnownEnds) -> (Tensor, Tensor) {
+    /// Returns x0 (B, S, 9) in `known.frame` and gripper probabilities (B, S).
+    pub fn sample(&self, rng: &mut Rng, ctx: &DiffusionContext, regression: bool, known: &KnownEnds) -> (Tensor, Tensor) {
         let (b, s) = (ctx.batch, self.cfg.segment_length);
         let dev = ctx.mask.device();
         let k = self.cfg.denoising_steps as usize;
+        let frame = &known.frame;
         if regression {
             let input = known.apply(&Tensor::zeros([b, s, POSE_CHANNELS], (Kind::Float, dev)));
-            let out = self.forward(ctx, &input, &self.steps_tensor(&vec![k - 1; b as usize], dev), ws);
-            let x0 = known.apply(&out.narrow(2, 0, POSE_CHANNELS).clamp(-1.0, 1.0));
+            let out = self.forward(ctx, &input, &self.steps_tensor(&vec![k - 1; b as usize], dev), frame);
+            let x0 = known.apply(&frame.clip(&out.narrow(2, 0, POSE_CHANNELS)));
             return (x0, out.select(2, POSE_CHANNELS).sigmoid());
         }
         let mut x = known.apply(&Self::normal(rng, [b, s, POSE_CHANNELS], dev));
@@ -397,10 +482,10 @@ impl Denoiser {
             _ => (0..k).rev().collect(),
         };
         for (i, &t) in steps.iter().enumerate() {
-            let out = self.forward(ctx, &x, &self.steps_tensor(&vec![t; b as usize], dev), ws);
+            let out = self.forward(ctx, &x, &self.steps_tensor(&vec![t; b as usize], dev), frame);
             let mut x0 = self.schedules.x0_from_prediction(&x, &out.narrow(2, 0, POSE_CHANNELS), t, self.cfg.prediction_type);
             if self.cfg.clip_sample {
-                x0 = x0.clamp(-1.0, 1.0);
+                x0 = frame.clip(&x0);
             }
             let next = match self.cfg.sampler {
                 Sampler::Ddpm => {
@@ -418,10 +503,10 @@ impl Denoiser {
     }
 }
 
-/// Decode sampled segments into poses (B x S x 8: xyz, unit wxyz quaternion with
+/// Decode sampled segments (in `frame`) into poses (B x S x 8: xyz, unit wxyz quaternion with
 /// consecutive quaternions in one hemisphere, gripper). Always finite and unit.
-pub fn decode_segments(x0: &Tensor, gripper: &Tensor, ws: &Workspace) -> Result<Vec<Vec<[f64; 8]>>, tch::TchError> {
-    let xyz = denormalise_positions(&x0.narrow(2, 0, 3), ws);
+pub fn decode_segments(x0: &Tensor, gripper: &Tensor, frame: &Frame, ws: &Workspace) -> Result<Vec<Vec<[f64; 8]>>, tch::TchError> {
+    let xyz = frame.positions_out(&x0.narrow(2, 0, 3));
     let (b, s) = (x0.size()[0] as usize, x0.size()[1] as usize);
     let p = Vec::<f32>::try_from(xyz.to_kind(Kind::Float).flatten(0, -1).to_device(tch::Device::Cpu))?;
     let r = Vec::<f32>::try_from(x0.narrow(2, 3, 6).to_kind(Kind::Float).flatten(0, -1).to_device(tch::Device::Cpu))?;
@@ -471,5 +556,49 @@ mod tests {
             let n: f64 = q.iter().map(|v| v * v).sum();
             assert!((n - 1.0).abs() < 1e-9, "{bad:?} -> {q:?}");
         }
+    }
+
+    #[test]
+    fn the_line_frame_measures_offsets_from_the_held_ends_line_in_its_own_units() {
+        let ws = Workspace { min: [-0.3, -0.4, 0.0], max: [0.4, 0.4, 0.7] };
+        let s = 50;
+        // a gripper step of 3 mm along y and a 30 cm move along x
+        let start = Tensor::from_slice(&[0.1f32, 0.0, 0.3, 0.1, 0.0, 0.3]).view([2, 3]);
+        let end = Tensor::from_slice(&[0.1f32, 0.003, 0.3, 0.4, 0.0, 0.3]).view([2, 3]);
+        let frame = Frame::new(PositionFrame::Line, &ws, &start, Some(&end), s);
+        let Frame::Line { unit, .. } = &frame else { panic!("a line frame") };
+        let units = Vec::<f32>::try_from(unit.flatten(0, -1)).unwrap();
+        assert!((units[0] as f64 - LINE_FRAME_MIN_UNIT_M).abs() < 1e-7 && (units[1] - 0.3).abs() < 1e-6, "{units:?}");
+        // waypoints on the line plus a 1 mm bump in z at the middle
+        let w = (Tensor::arange(s, (Kind::Float, tch::Device::Cpu)) / (s - 1) as f64).view([1, s, 1]);
+        let mut xyz = start.unsqueeze(1) + (end.unsqueeze(1) - start.unsqueeze(1)) * &w;
+        let bump = Tensor::zeros([2, s, 3], (Kind::Float, tch::Device::Cpu));
+        let _ = bump.narrow(1, s / 2, 1).narrow(2, 2, 1).fill_(0.001);
+        xyz = xyz + &bump;
+        let x = frame.positions_in(&xyz);
+        assert!(crate::test_util::max_abs(&(frame.positions_out(&x) - &xyz)) < 1e-6, "round trip");
+        let v = Vec::<f32>::try_from(x.flatten(0, -1)).unwrap();
+        let at = |b: usize, i: usize, c: usize| v[(b * s as usize + i) * 3 + c] as f64;
+        for b in 0..2 {
+            for c in 0..3 {
+                assert!(at(b, 0, c).abs() < 1e-6 && at(b, s as usize - 1, c).abs() < 1e-5, "ends on the line: 0");
+            }
+        }
+        // 1 mm is 0.05 of the short segment's 2 cm unit, 0.0033 of the long one's 30 cm, 0.0029 of the workspace's 0.35 m
+        assert!((at(0, s as usize / 2, 2) - 0.05).abs() < 1e-4 && (at(1, s as usize / 2, 2) - 0.001 / 0.3).abs() < 1e-5);
+        let ws_frame = Frame::new(PositionFrame::Workspace, &ws, &start, Some(&end), s);
+        let xw = Vec::<f32>::try_from(ws_frame.positions_in(&xyz).flatten(0, -1)).unwrap();
+        let mid = (s as usize / 2) * 3 + 2;
+        assert!((xw[mid] as f64 - (0.301 / 0.7 * 2.0 - 1.0)).abs() < 1e-5);
+        // the known ends of a line frame are 0 in position, their own 6D rotation
+        let pose = Tensor::from_slice(&[0.1f32, 0.0, 0.3, 1.0, 0.0, 0.0, 0.0, 1.0, 0.1, 0.0, 0.3, 1.0, 0.0, 0.0, 0.0, 1.0]).view([2, 8]);
+        let held = Vec::<f32>::try_from(frame.pose_at(&pose, 0).flatten(0, -1)).unwrap();
+        assert_eq!(held, vec![0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0, 0.0]);
+        // clip_sample: line positions within +-LINE_FRAME_CLIP, 6D within +-1
+        let wild = Tensor::full([1, 1, POSE_CHANNELS], 5.0, (Kind::Float, tch::Device::Cpu));
+        let clipped = Vec::<f32>::try_from(frame.clip(&wild).flatten(0, -1)).unwrap();
+        assert_eq!(clipped, vec![3.0, 3.0, 3.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0]);
+        let clipped = Vec::<f32>::try_from(ws_frame.clip(&wild).flatten(0, -1)).unwrap();
+        assert_eq!(clipped, vec![1.0; 9]);
     }
 }

@@ -337,8 +337,8 @@ impl Policy {
                     let t = Instant::now();
                     let ctx = d.context(&SceneTokens::of(&scene), keypose.as_ref(), &ws);
                     let known = d.known_ends(&b.proprio, keypose.as_ref(), &ws);
-                    let (x0, grip) = d.sample(&mut rng, &ctx, &ws, cfg.method == Method::Act3dRegression, &known);
-                    let mut segs = decode_segments(&x0, &grip, &ws)?;
+                    let (x0, grip) = d.sample(&mut rng, &ctx, cfg.method == Method::Act3dRegression, &known);
+                    let mut segs = decode_segments(&x0, &grip, &known.frame, &ws)?;
                     if d.cfg.blend_ends {
                         segs = blend_ends(segs, &b.proprio, keypose.as_ref())?;
                     }
@@ -895,6 +895,42 @@ mod tests {
         }
         let mut keypose_only = Policy::untrained(Config::preset("smoke", "act3d_planner").unwrap(), ws(), Device::Cpu).unwrap();
         assert!(keypose_only.set_sampling_steps(Some(5)).err().unwrap().to_string().contains("no denoiser"));
+    }
+
+    #[test]
+    fn a_line_frame_denoiser_samples_segments_from_the_current_pose_to_the_keypose_and_trains() {
+        let mut cfg = Config::preset("smoke", "chained_diffuser").unwrap();
+        let d = cfg.diffuser.as_mut().unwrap();
+        d.position_frame = crate::config::PositionFrame::Line;
+        d.inpaint_endpoints = false;
+        assert!(cfg.validate().unwrap_err().to_string().contains("inpaint_endpoints"));
+        cfg.diffuser.as_mut().unwrap().inpaint_endpoints = true;
+        cfg.validate().unwrap();
+        let mut open_loop = Config::preset("smoke", "openloop_diffusion").unwrap();
+        let d = open_loop.diffuser.as_mut().unwrap();
+        (d.position_frame, d.inpaint_endpoints) = (crate::config::PositionFrame::Line, true);
+        assert!(open_loop.validate().unwrap_err().to_string().contains("keypose head"));
+        let p = Policy::untrained(cfg.clone(), ws(), Device::Cpu).unwrap();
+        let o = synthetic_observation(&cfg);
+        p.reseed(3);
+        let a = p.act(&o).unwrap();
+        let seg = a.segment.unwrap();
+        assert_eq!(seg.len(), 50);
+        for w in &seg {
+            let n: f64 = w[3..7].iter().map(|v| v * v).sum();
+            assert!(w.iter().all(|v| v.is_finite()) && (n - 1.0).abs() < 1e-6, "{w:?}");
+        }
+        assert!((0..3).all(|c| (seg[0][c] - o.proprio[c]).abs() < 1e-4), "the held start: {:?} vs {:?}", seg[0], o.proprio);
+        assert!((0..3).all(|c| (seg[49][c] - a.position[c]).abs() < 1e-4), "the held end: {:?} vs {:?}", seg[49], a.position);
+        // its loss on a segment is finite and trains the denoiser
+        let d = p.diffuser.as_ref().unwrap();
+        let scene = p.model.encode(&batch(&[&o], Device::Cpu));
+        let k = Tensor::from_slice(&seg[49].map(|v| v as f32)).view([1, 8]);
+        let ctx = d.context(&SceneTokens::of(&scene), Some(&k), &ws());
+        let segment = Tensor::from_slice(&seg.iter().flat_map(|w| w.map(|v| v as f32)).collect::<Vec<_>>()).view([1, 50, 8]);
+        let (mse, grip) = d.loss(&mut Rng::new(3, 0), &ctx, &segment, &Tensor::ones([1], (Kind::Float, Device::Cpu)), &ws(), false);
+        assert!(mse.double_value(&[]).is_finite() && mse.double_value(&[]) > 0.0 && grip.double_value(&[]).is_finite());
+        assert!(mse.requires_grad());
     }
 
     #[test]
