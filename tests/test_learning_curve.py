@@ -18,7 +18,7 @@ spec.loader.exec_module(learning_curve)
 
 
 def _config():
-    return {"ghost": {"language_layers": 0}, "diffuser": {"prediction_type": "epsilon", "blend_ends": False},
+    return {"ghost": {"language_layers": 0}, "diffuser": {"prediction_type": "epsilon", "blend_ends": False, "position_frame": "workspace"},
             "training": {"denoiser_only": False, "keypose_noise": [0.0, 0.0], "start_noise": [0.0, 0.0],
                          "augment": {"crop_scale": None, "proprio_position_std": 0.0, "proprio_rotation_std_deg": 0.0}}}
 
