@@ -256,7 +256,6 @@ pub struct KnownEnds {
 }
 
 impl KnownEnds {
-
     /// Overwrite the known waypoints of x (B, S, 9).
     fn apply(&self, x: &Tensor) -> Tensor {
         let s = x.size()[1];
